@@ -30,6 +30,9 @@ class ShardError(WomdError):
             where += f" at byte {offset}"
         super().__init__(f"{where}: {cause}")
 
+    def __reduce__(self):  # picklable across Dask workers despite the custom signature
+        return (type(self), (self.path, self.cause, self.offset, self.record_index))
+
 
 class DecodeError(ShardError):
     """A record's bytes are framed correctly but are not a valid Scenario."""

@@ -35,11 +35,16 @@ def masked_crc32c(data: bytes | memoryview) -> int:
 
 @dataclass(frozen=True)
 class RawRecord:
-    """One framed record: its index and header byte offset in the (uncompressed) stream."""
+    """One framed record: its index and header byte offset in the (uncompressed) stream.
+
+    With `read_records(..., skip_corrupt=True)` a corrupt record is yielded with `data=b""`
+    and `error` set to the ShardError, instead of being raised.
+    """
 
     index: int
     offset: int
     data: bytes
+    error: ShardError | None = None
 
 
 def _open_bytes(path: Path) -> bytes | mmap.mmap:
@@ -63,13 +68,30 @@ def _open_bytes(path: Path) -> bytes | mmap.mmap:
         raise ShardError(str(path), f"cannot read: {e.strerror or e}") from None
 
 
-def read_records(path: str | os.PathLike, check_crc: bool = True) -> Iterator[RawRecord]:
+def read_records(path: str | os.PathLike, check_crc: bool = True,
+                 skip_corrupt: bool = False) -> Iterator[RawRecord]:
     """Yield every record of a TFRecord shard, checking both CRCs.
 
     Raises:
         ShardError: naming the file, record index and byte offset, for a truncated record,
             a CRC mismatch or an unreadable file. An empty file yields nothing.
+    With `skip_corrupt`, a record whose data CRC fails is yielded with its `error` and reading
+    goes on (its length header was intact); a bad header or a truncation cannot be stepped
+    over, so it is yielded as the last record, its error saying the rest is unreadable.
+    An unreadable file still raises.
     """
+    for record in _read_records(path, check_crc):
+        if record.error is None:
+            yield record
+        elif skip_corrupt:
+            yield record
+            if "data CRC" not in record.error.cause:
+                return
+        else:
+            raise record.error
+
+
+def _read_records(path: str | os.PathLike, check_crc: bool) -> Iterator[RawRecord]:
     path = Path(path)
     buf = _open_bytes(path)
     view = memoryview(buf)
@@ -79,28 +101,34 @@ def read_records(path: str | os.PathLike, check_crc: bool = True) -> Iterator[Ra
     try:
         while pos < size:
             if size - pos < _HEADER.size:
-                raise ShardError(str(path), f"truncated record header ({size - pos} of 12 bytes)",
-                                 pos, index)
+                yield _bad(path, f"truncated record header ({size - pos} of 12 bytes)", pos, index)
+                return
             length, length_crc = _HEADER.unpack_from(buf, pos)
             if check_crc and masked_crc32c(view[pos:pos + 8]) != length_crc:
-                raise ShardError(str(path), "length CRC mismatch (corrupt header)", pos, index)
+                yield _bad(path, "length CRC mismatch (corrupt header)", pos, index)
+                return
             start = pos + _HEADER.size
             end = start + length
             if end + _FOOTER.size > size:
-                raise ShardError(
-                    str(path), f"truncated record: {length} data bytes announced, "
-                    f"{max(0, size - start - _FOOTER.size)} present", pos, index)
+                yield _bad(path, f"truncated record: {length} data bytes announced, "
+                           f"{max(0, size - start - _FOOTER.size)} present", pos, index)
+                return
             data = bytes(view[start:end])
             (data_crc,) = _FOOTER.unpack_from(buf, end)
             if check_crc and masked_crc32c(data) != data_crc:
-                raise ShardError(str(path), "data CRC mismatch (corrupt record)", pos, index)
-            yield RawRecord(index, pos, data)
+                yield _bad(path, "data CRC mismatch (corrupt record)", pos, index)
+            else:
+                yield RawRecord(index, pos, data)
             pos = end + _FOOTER.size
             index += 1
     finally:
         view.release()
         if isinstance(buf, mmap.mmap):
             buf.close()
+
+
+def _bad(path: Path, cause: str, offset: int, index: int) -> RawRecord:
+    return RawRecord(index, offset, b"", ShardError(str(path), cause, offset, index))
 
 
 def frame_record(data: bytes) -> bytes:

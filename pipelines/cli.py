@@ -1,0 +1,175 @@
+"""The `pipelines` command line: run stages, inspect and verify artifacts, make synthetic data."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from pipelines.artifacts import ArtifactError, ArtifactStore
+from pipelines.config import ConfigError, load_config
+from pipelines.execution import Execution
+from pipelines.stages import STAGES
+from pipelines.stages.base import RunContext, StageError
+from womd_curation.errors import WomdError
+
+log = logging.getLogger("pipelines")
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--input", help="a shard, a folder of shards (or of split folders), or a glob")
+    p.add_argument("--split", help="split name for a folder of shards (default: the folder name)")
+    p.add_argument("--config", help="a TOML file overriding pipeline.toml")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="STAGE.KEY=VALUE",
+                   help="override one config value (repeatable)")
+    p.add_argument("--artifacts", help="artifact store root (default: run.artifacts_root)")
+    p.add_argument("--workers", type=int, help="Dask LocalCluster workers (default: run.workers; 0 = cores)")
+    p.add_argument("--scheduler", help="address of an existing Dask scheduler, tcp://HOST:PORT")
+    p.add_argument("--on-error", choices=("fail", "skip"), help="corrupt input records: stop, or record and go on")
+    p.add_argument("--from", dest="upstream", action="append", default=[], metavar="STAGE@FINGERPRINT",
+                   help="consume this artifact instead of the newest of its stage (repeatable)")
+    p.add_argument("--force", action="store_true", help="recompute even when the artifact exists")
+    p.add_argument("--no-progress", action="store_true", help="log lines instead of a progress bar")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pipelines", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run a stage (or `all`)")
+    run.add_argument("stage", choices=[*STAGES, "all"])
+    _add_run_options(run)
+    demo = sub.add_parser("demo", help="synthetic shards -> every stage, with a summary")
+    demo.add_argument("--out", default="demo_out", help="folder for shards, artifacts and figures")
+    demo.add_argument("--scenarios", type=int, default=64)
+    demo.add_argument("--workers", type=int, default=2)
+    synth = sub.add_parser("synth", help="write synthetic WOMD-format shards")
+    synth.add_argument("--out", required=True)
+    synth.add_argument("--scenarios", type=int, default=64)
+    synth.add_argument("--shards", type=int, default=4)
+    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--size", choices=("small", "real"), default="small",
+                       help="small: fast test scenes; real: WOMD-sized scenes (~1 MB records)")
+    for name, text in (("ls", "list artifacts"), ("show", "show a manifest and its lineage"),
+                       ("verify", "check artifact files against their manifests")):
+        p = sub.add_parser(name, help=text)
+        if name != "ls":
+            p.add_argument("ref", nargs="?" if name == "verify" else None,
+                           help="STAGE or STAGE@FINGERPRINT")
+        p.add_argument("--artifacts", default=None)
+        p.add_argument("--config", default=None)
+    return parser
+
+
+def _store(args: argparse.Namespace, config: dict) -> ArtifactStore:
+    return ArtifactStore(Path(args.artifacts or config["run"]["artifacts_root"]))
+
+
+def _context(args: argparse.Namespace) -> RunContext:
+    config = load_config(args.config, args.overrides)
+    run_cfg = config["run"]
+    upstream = {}
+    for ref in args.upstream:
+        stage, _, fp = ref.partition("@")
+        if stage not in STAGES or not fp:
+            raise ConfigError(f"--from {ref}: expected STAGE@FINGERPRINT with STAGE one of {list(STAGES)}")
+        upstream[stage] = ref
+    workers = args.workers if args.workers is not None else run_cfg["workers"]
+    return RunContext(
+        store=_store(args, config), config=config,
+        execution=Execution(workers=workers, scheduler=args.scheduler,
+                            progress=False if args.no_progress else None),
+        input=args.input, split=args.split, upstream=upstream, force=args.force,
+        on_error=args.on_error or run_cfg["on_error"])
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    ctx = _context(args)
+    stages = list(STAGES) if args.stage == "all" else [args.stage]
+    for name in stages:
+        manifest, hit = STAGES[name].run(ctx)
+        verdict = "cache hit, skipped" if hit else f"built in {manifest.wall_time_s:.1f} s"
+        print(f"{manifest.ref}: {verdict}; {json.dumps(manifest.counts, sort_keys=True)}")
+    return 0
+
+
+def cmd_ls(args: argparse.Namespace) -> int:
+    store = _store(args, load_config(args.config))
+    manifests = store.list_all()
+    if not manifests:
+        print(f"no artifacts in {store.root}")
+    for m in manifests:
+        counts = ", ".join(f"{k}={v}" for k, v in m.counts.items() if not isinstance(v, dict))
+        print(f"{m.ref}  {m.created}  {counts}")
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    store = _store(args, load_config(args.config))
+    m = store.resolve(args.ref) if "@" in args.ref else store.latest(args.ref)
+    if m is None:
+        raise StageError(f"no committed {args.ref} artifact in {store.root}")
+    print(m.to_json())
+    for stage, fp, upstream in store.lineage(m):
+        print(f"  <- {stage}@{fp}" + ("" if upstream else " (missing)"))
+    return 0
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    store = _store(args, load_config(args.config))
+    if args.ref:
+        m = store.resolve(args.ref) if "@" in args.ref else store.latest(args.ref)
+        if m is None:
+            raise StageError(f"no committed {args.ref} artifact in {store.root}")
+        problems = {m.ref: store.verify(m.stage, m.fingerprint)}
+    else:
+        problems = store.verify_all()
+    bad = 0
+    for ref, issues in sorted(problems.items()):
+        print(f"{ref}: {'ok' if not issues else '; '.join(issues)}")
+        bad += bool(issues)
+    return 1 if bad else 0
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from womd_curation.synthetic import SyntheticConfig, generate_shards
+
+    paths = generate_shards(Path(args.out), SyntheticConfig(
+        num_scenarios=args.scenarios, num_shards=args.shards, seed=args.seed, size=args.size))
+    print(f"wrote {args.scenarios} scenarios into {len(paths)} shards under {args.out}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from pipelines.demo import run_demo
+
+    return run_demo(Path(args.out), scenarios=args.scenarios, workers=args.workers)
+
+
+COMMANDS = {"run": cmd_run, "ls": cmd_ls, "show": cmd_show, "verify": cmd_verify,
+            "synth": cmd_synth, "demo": cmd_demo}
+
+
+def main(argv: list[str] | None = None) -> int:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("pipelines: %(message)s"))
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    log.propagate = False
+    args = _parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except ConfigError as e:
+        print(f"pipelines: config error: {e}", file=sys.stderr)
+        return 2
+    except (WomdError, StageError, ArtifactError, RuntimeError) as e:
+        print(f"pipelines: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("pipelines: interrupted; finished shards are kept and a rerun resumes", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,127 @@
+"""Running per-shard tasks on Dask, with progress, resuming from committed partials.
+
+Tasks are pure functions of (item, parameters) that return their result; the driver commits
+each result as a partial of the artifact being written, in whatever order tasks finish, and
+the stage assembles the partials in a fixed order afterwards. So the output does not depend
+on the number of workers, on the scheduler or on completion order.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+log = logging.getLogger("pipelines")
+
+
+@dataclass(frozen=True)
+class Execution:
+    """Where tasks run.
+
+    Attributes:
+        workers: processes of the default LocalCluster (0 = one per core).
+        scheduler: address of an existing Dask scheduler (`tcp://host:port`); overrides workers.
+        progress: show a progress bar (None: only on a terminal).
+    """
+
+    workers: int = 0
+    scheduler: str | None = None
+    progress: bool | None = None
+
+    def num_workers(self) -> int:
+        return self.workers if self.workers > 0 else (os.cpu_count() or 1)
+
+
+@contextlib.contextmanager
+def dask_client(execution: Execution) -> Iterator[Any]:
+    """A `distributed.Client`: on the given scheduler, or on a new LocalCluster."""
+    from distributed import Client, LocalCluster
+
+    if execution.scheduler:
+        try:
+            client = Client(execution.scheduler, timeout="10s")
+        except OSError as e:
+            raise RuntimeError(f"cannot reach Dask scheduler {execution.scheduler}: {e}") from None
+        with client:
+            yield client
+        return
+    # One thread per process: the tasks are CPU-bound Python, so processes give parallelism.
+    with LocalCluster(n_workers=execution.num_workers(), threads_per_worker=1, processes=True,
+                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
+            Client(cluster) as client:
+        yield client
+
+
+class Progress:
+    """Shards done, scenarios/s and ETA: a bar on a terminal, log lines otherwise."""
+
+    def __init__(self, label: str, total: int, enabled: bool | None) -> None:
+        self.label, self.total = label, total
+        self.done = self.records = 0
+        self.t0 = time.monotonic()
+        self._last_log = 0.0
+        use_bar = sys.stderr.isatty() if enabled is None else enabled
+        self.bar = None
+        if use_bar and total:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=label, unit="shard", file=sys.stderr, leave=False)
+
+    def update(self, records: int) -> None:
+        self.done += 1
+        self.records += records
+        rate = self.records / max(time.monotonic() - self.t0, 1e-9)
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"{rate:,.0f} scenarios/s")
+            self.bar.update(1)
+            return
+        now = time.monotonic()
+        if self.done == self.total or now - self._last_log >= 5.0:
+            self._last_log = now
+            eta = (self.total - self.done) * (now - self.t0) / self.done
+            log.info("%s: %d/%d shards, %d scenarios, %.0f scenarios/s, ETA %.0f s",
+                     self.label, self.done, self.total, self.records, rate, eta)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_tasks(label: str, fn: Callable[..., Any], items: Sequence[Any], keys: Sequence[str],
+              done: Callable[[str], bool], commit: Callable[[str, Any], int],
+              execution: Execution, **params: Any) -> int:
+    """Run `fn(item, **params)` for every item whose key is not `done`, committing each result.
+
+    `commit(key, result)` stores a result and returns the number of records it covers (for
+    the progress line). Returns the number of tasks run. The first task error stops the run
+    (after cancelling the rest) and is raised; results committed before it stay committed.
+    """
+    todo = [(k, it) for k, it in zip(keys, items) if not done(k)]
+    if len(todo) < len(items):
+        log.info("%s: resuming, %d of %d shards already done", label, len(items) - len(todo),
+                 len(items))
+    if not todo:
+        return 0
+    progress = Progress(label, len(todo), execution.progress)
+    try:
+        with dask_client(execution) as client:
+            from distributed import as_completed
+
+            futures = {client.submit(fn, it, key=f"{label}-{k}-{os.getpid()}", pure=False,
+                                     **params): k for k, it in todo}
+            try:
+                for future in as_completed(futures):
+                    result = future.result()  # re-raises the task's exception here
+                    progress.update(commit(futures[future], result))
+            except BaseException:
+                client.cancel(list(futures))
+                raise
+    finally:
+        progress.close()
+    return len(todo)

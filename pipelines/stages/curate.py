@@ -1,0 +1,156 @@
+"""`pipelines run curate`: raw shards -> curation report (Parquet, one row per record x ego).
+
+Rows = records read, always: a kept or rejected scenario has one row per candidate ego (one
+for ego = "sdc"), a record with no candidate has one row with reason `no_candidate_ego`, and
+with `--on-error skip` a corrupt record has one row with reason `corrupt: ...`.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipelines.artifacts import ArtifactWriter, Manifest
+from pipelines.execution import run_tasks
+from pipelines.stages.base import RunContext, StageError, build_artifact
+from womd_curation.curation import CurationConfig, curate_scenario
+from womd_curation.decode import decode_scenario
+from womd_curation.errors import DecodeError, WomdError
+from womd_curation.sources import WOMD_SPLITS, find_split_shards
+from womd_curation.tfrecord import read_records
+
+STAGE = "curate"
+SCHEMA_VERSION = 1
+REPORT_FILE = "curation.parquet"
+
+SCHEMA = pa.schema([
+    ("split", pa.string()),
+    ("shard", pa.string()),
+    ("record_index", pa.int64()),
+    ("byte_offset", pa.int64()),
+    ("scenario_id", pa.string()),
+    ("ego_track_index", pa.int32()),
+    ("ego_object_id", pa.int64()),
+    ("ego_object_type", pa.int8()),
+    ("num_tracks", pa.int32()),
+    ("num_map_features", pa.int32()),
+    ("ego_num_valid", pa.int32()),
+    ("ego_valid_at_current", pa.bool_()),
+    ("ego_displacement_m", pa.float64()),
+    ("ego_path_length_m", pa.float64()),
+    ("max_consecutive_invalid", pa.int32()),
+    ("kept", pa.bool_()),
+    ("reject_reason", pa.string()),
+])
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    """One shard to curate: its split, its path relative to the input root, its real path."""
+
+    split: str
+    shard: str
+    path: str
+
+
+def curate_shard(task: ShardTask, config: dict, on_error: str) -> pa.Table:
+    """The report rows of one shard, in record order (a Dask task: pure, picklable)."""
+    cfg = CurationConfig(**config)
+    rows: list[dict] = []
+    for raw in read_records(task.path, skip_corrupt=on_error == "skip"):
+        where = {"split": task.split, "shard": task.shard, "record_index": raw.index,
+                 "byte_offset": raw.offset}
+        if raw.error is not None:
+            rows.append(where | _corrupt(raw.error.cause, raw.error.cause.startswith("data")))
+            continue
+        try:
+            scenario = decode_scenario(raw.data, path=task.path, offset=raw.offset,
+                                       record_index=raw.index)
+        except DecodeError as e:
+            if on_error != "skip":
+                raise
+            rows.append(where | _corrupt(e.cause, True))
+            continue
+        rows.extend(where | row for row in curate_scenario(scenario, cfg))
+    return pa.Table.from_pylist(rows, schema=SCHEMA)
+
+
+def _corrupt(cause: str, resumable: bool) -> dict:
+    tail = "" if resumable else " (the rest of the shard cannot be read)"
+    return {"kept": False, "reject_reason": f"corrupt: {cause}{tail}"}
+
+
+def _split_order(split: str) -> tuple[int, str]:
+    return (WOMD_SPLITS.index(split) if split in WOMD_SPLITS else len(WOMD_SPLITS), split)
+
+
+def plan_tasks(input_spec: str, split: str | None) -> tuple[Path, list[ShardTask]]:
+    """The input root and the shard tasks, in the report's order (split, then path)."""
+    groups = find_split_shards(input_spec, split)
+    spec = Path(input_spec)
+    root = spec if spec.is_dir() else next(iter(groups.values()))[0].parent
+    tasks = [ShardTask(name, Path(p).resolve().relative_to(root.resolve()).as_posix(), str(p))
+             for name in sorted(groups, key=_split_order) for p in groups[name]]
+    return root, tasks
+
+
+def _ipc_bytes(table: pa.Table) -> bytes:
+    sink = io.BytesIO()
+    with pa.ipc.new_file(sink, table.schema) as w:
+        w.write_table(table)
+    return sink.getvalue()
+
+
+def _read_ipc(data: bytes) -> pa.Table:
+    return pa.ipc.open_file(pa.BufferReader(data)).read_all()
+
+
+def _counts(table: pa.Table) -> dict:
+    reasons = Counter(r for r in table.column("reject_reason").to_pylist() if r is not None)
+    corrupt = sum(n for r, n in reasons.items() if r.startswith("corrupt"))
+    by_reason = {r: n for r, n in sorted(reasons.items()) if not r.startswith("corrupt")}
+    records = len({(s, i) for s, i in zip(table.column("shard").to_pylist(),
+                                          table.column("record_index").to_pylist())})
+    kept = table.column("kept").to_pylist()
+    splits = Counter(s for s, k in zip(table.column("split").to_pylist(), kept) if k)
+    return {"records": records, "rows": table.num_rows, "kept": sum(kept),
+            "rejected": table.num_rows - sum(kept) - corrupt, "corrupt": corrupt,
+            "rejected_by_reason": by_reason, "kept_by_split": dict(sorted(splits.items()))}
+
+
+def run(ctx: RunContext) -> tuple[Manifest, bool]:
+    if not ctx.input:
+        raise StageError("curate needs --input PATH (a shard, a folder of shards or a glob)")
+    config = ctx.section(STAGE)
+    try:
+        CurationConfig(**config)
+    except ValueError as e:
+        raise StageError(str(e)) from None
+    root, tasks = plan_tasks(ctx.input, ctx.split)
+    shards = ctx.store.describe_inputs([t.path for t in tasks], base=root)
+    by_path = {s["path"]: s for s in shards}
+    inputs = {"shards": [by_path[t.shard] | {"split": t.split} for t in tasks]}
+    keys = [f"{i:06d}" for i in range(len(tasks))]
+
+    def build(writer: ArtifactWriter) -> dict:
+        def commit(key: str, table: pa.Table) -> int:
+            writer.write_partial_bytes(key, _ipc_bytes(table))
+            return table.num_rows
+
+        run_tasks(STAGE, curate_shard, tasks, keys, writer.has_partial, commit, ctx.execution,
+                  config=config, on_error=ctx.on_error)
+        table = pa.concat_tables([_read_ipc(writer.read_partial_bytes(k)) for k in keys])
+        pq.write_table(table, writer.out_dir / REPORT_FILE, compression="zstd")
+        return _counts(table)
+
+    return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build,
+                          extra={"input_root": str(root.resolve()), "on_error": ctx.on_error})
+
+
+__all__ = ["REPORT_FILE", "SCHEMA", "STAGE", "ShardTask", "WomdError", "curate_shard", "run"]
