@@ -185,6 +185,7 @@ _VALID_LAYOUT = ((2, 0x11), (11, 0x19), (20, 0x21), (29, 0x2D), (34, 0x35), (39,
 _INVALID_LAYOUT = ((2, 0x21), (11, 0x58), (12, 0x00))
 _POINT_LAYOUT = ((2, 0x09), (11, 0x11), (20, 0x19))
 _F64 = struct.Struct("<d")
+_TIMESTAMP_RUN = re.compile(rb"(?:\x09.{8})+", re.DOTALL)
 
 
 def _varint(buf: bytes, pos: int) -> tuple[int, int]:
@@ -287,35 +288,56 @@ class _FastDecoder:
         interest: list[int] = []
         dyn: list[tuple[int, int]] = []
         self.features: list[tuple] = []
-        for number, wire, value, start, stop in _fields(buf, 0, len(buf)):
-            if number == 2 and wire == 2:
-                tid, ttype, n = self._track(len(track_ids), start, stop)
-                track_ids.append(tid)
-                track_types.append(ttype)
-                track_states.append(n)
-            elif number == 8 and wire == 2:
-                self._map_feature(start, stop)
-            elif number == 7 and wire == 2:
-                dyn.append((start, stop))
-            elif number == 1 and wire == 1:
-                stamps.append(self.arr[start:stop])
-            elif number == 1 and wire == 2:  # packed doubles
-                stamps.append(self.arr[start:stop])
-            elif number == 5 and wire == 2:
-                scenario_id = bytes(buf[start:stop]).decode("utf-8")
-            elif number == 10 and wire == 0:
-                current = _signed(value)
-            elif number == 6 and wire == 0:
-                sdc = _signed(value)
-            elif number == 4 and wire == 0:
-                interest.append(_signed(value))
-            elif number == 4 and wire == 2:
-                interest.extend(self._packed_varints(start, stop))
-            elif number == 11 and wire == 2:
-                ttp.append(self._required_prediction(start, stop))
-            elif number in (1, 2, 4, 5, 6, 7, 8, 10, 11):
+        pos, end = 0, len(buf)
+        while pos < end:
+            if buf[pos] == 0x09:  # timestamps_seconds: a run of unpacked doubles
+                m = _TIMESTAMP_RUN.match(buf, pos)
+                stop = m.end() if m else pos + 9
+                stamps.append(self.arr[pos:stop].reshape(-1, 9)[:, 1:].reshape(-1))
+                pos = stop
+                continue
+            key, pos = _varint(buf, pos)
+            number, wire = key >> 3, key & 7
+            if wire == 2:
+                length, pos = _varint(buf, pos)
+                start, stop = pos, pos + length
+                pos = stop
+                if number == 2:
+                    tid, ttype, n = self._track(len(track_ids), start, stop)
+                    track_ids.append(tid)
+                    track_types.append(ttype)
+                    track_states.append(n)
+                elif number == 8:
+                    self._map_feature(start, stop)
+                elif number == 7:
+                    dyn.append((start, stop))
+                elif number == 1:  # packed doubles
+                    stamps.append(self.arr[start:stop])
+                elif number == 5:
+                    scenario_id = bytes(buf[start:stop]).decode("utf-8")
+                elif number == 4:
+                    interest.extend(self._packed_varints(start, stop))
+                elif number == 11:
+                    ttp.append(self._required_prediction(start, stop))
+                elif number in (6, 10):
+                    raise _NonCanonical(f"field {number} with wire type {wire}")
+                # other fields (lidar, camera tokens): skipped, as protobuf does
+            elif wire == 0:
+                value, pos = _varint(buf, pos)
+                if number == 10:
+                    current = _signed(value)
+                elif number == 6:
+                    sdc = _signed(value)
+                elif number == 4:
+                    interest.append(_signed(value))
+                elif number in (1, 2, 5, 7, 8, 11):
+                    raise _NonCanonical(f"field {number} with wire type {wire}")
+            elif wire in (1, 5) and number not in (1, 2, 4, 5, 6, 7, 8, 10, 11):
+                pos += 8 if wire == 1 else 4
+            else:
                 raise _NonCanonical(f"field {number} with wire type {wire}")
-            # other fields (lidar, camera tokens): skipped, as protobuf does
+        if pos != end:
+            raise _NonCanonical("field overruns the record")
         timestamps = (np.concatenate(stamps).view("<f8").astype(np.float64)
                       if stamps else np.zeros(0, np.float64))
         return Scenario(

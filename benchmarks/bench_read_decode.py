@@ -1,0 +1,98 @@
+"""TFRecord read throughput (CRC on) and Scenario decode latency.
+
+    python benchmarks/bench_read_decode.py [--mb 512] [--repeats 5] [--synthetic 20]
+
+Prints a table of medians. Reading is measured from the page cache (the shard is read once
+before timing). Decode is measured per record on one core: the fast path, the reference path
+(attribute access on the parsed message), and protobuf's parse alone for scale, on the real
+WOMD sample (shared/womd_samples, when present) and on synthetic WOMD-sized records.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from womd_curation.decode import decode_scenario, scenario_from_proto
+from womd_curation.proto import scenario_pb2 as pb
+from womd_curation.tfrecord import read_records, write_records
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "womd_samples" / \
+    "motion_data_one_scenario.tfrecord"
+
+
+def _median_ms(fn, data: bytes, repeats: int) -> float:
+    fn(data)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn(data)
+        times.append(time.perf_counter() - t)
+    return statistics.median(times) * 1e3
+
+
+def bench_read(records: list[bytes], mb: int, repeats: int) -> tuple[float, float]:
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.tfrecord"
+        total = 0
+        out = []
+        while total < mb * 2**20:
+            for r in records:
+                out.append(r)
+                total += len(r)
+        write_records(path, out)
+        size = path.stat().st_size
+        for _ in read_records(path):  # warm the page cache
+            pass
+        rates = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            n = sum(len(r.data) for r in read_records(path))
+            rates.append(size / (time.perf_counter() - t) / 1e9)
+        assert n > 0
+    return statistics.median(rates), size / 1e6
+
+
+def decode_rows(name: str, records: list[bytes], repeats: int) -> list[tuple]:
+    rows = []
+    for label, fn in (("fast decode_scenario", decode_scenario),
+                      ("reference (attribute access)",
+                       lambda d: scenario_from_proto(pb.Scenario.FromString(d))),
+                      ("protobuf parse only", pb.Scenario.FromString)):
+        per_record = [_median_ms(fn, d, repeats) for d in records]
+        rows.append((name, label, statistics.median(per_record), len(records),
+                     statistics.median(len(d) for d in records) / 1e6))
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--mb", type=int, default=512, help="size of the shard read back")
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--synthetic", type=int, default=20, help="synthetic real-size records")
+    args = ap.parse_args()
+    sources: list[tuple[str, list[bytes]]] = []
+    if REAL.is_file():
+        sources.append(("real WOMD sample", [r.data for r in read_records(REAL)]))
+    try:
+        from womd_curation.synthetic import SyntheticConfig, make_scenario
+
+        cfg = SyntheticConfig(num_scenarios=args.synthetic, num_shards=1, seed=0, size="real")
+        sources.append(("synthetic, real size", [
+            make_scenario(cfg, i).SerializeToString(deterministic=True)
+            for i in range(args.synthetic)]))
+    except ImportError:
+        pass
+    print(f"{'records':<22} {'decoder':<30} {'median ms':>10} {'n':>4} {'MB/rec':>7}")
+    for name, records in sources:
+        for row in decode_rows(name, records, args.repeats):
+            print(f"{row[0]:<22} {row[1]:<30} {row[2]:>10.2f} {row[3]:>4} {row[4]:>7.2f}")
+    rate, size = bench_read(sources[-1][1], args.mb, max(3, args.repeats // 3))
+    print(f"\nTFRecord read, CRC on, page cache: {rate:.2f} GB/s (median, {size:.0f} MB shard)")
+
+
+if __name__ == "__main__":
+    main()
