@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -69,7 +70,8 @@ def test_cache_hit_and_new_version_on_threshold_change(shards, tmp_path, capsys)
                       if not p.name.startswith("."))
     assert len(versions) == 2
     assert main(["ls", "--artifacts", art]) == 0
-    assert all(v in capsys.readouterr().out for v in versions)
+    listing = capsys.readouterr().out
+    assert all(v in listing for v in versions)
 
 
 def test_same_bytes_for_one_or_two_workers(shards, tmp_path):
@@ -147,21 +149,33 @@ def test_skip_records_corrupt_rows_and_keeps_the_accounting(shards, tmp_path):
     assert bad["byte_offset"].item() == 0 and not bad["kept"].item()
 
 
-def test_a_failed_run_resumes_from_finished_shards(shards, tmp_path, capsys):
-    victim = _corrupt_copy(shards, tmp_path / "in")
+def test_a_killed_run_resumes_from_finished_shards(tmp_path, capsys):
+    data = tmp_path / "in"
+    generate_shards(data, SyntheticConfig(num_scenarios=600, num_shards=3, seed=3))
     art = tmp_path / "art"
-    assert _run("--input", str(tmp_path / "in"), "--artifacts", str(art), "--workers", "1") == 1
-    partials = list(art.glob("curate/.*.partial/parts/*"))
-    assert 1 <= len(partials) <= 2  # the shards finished before the failure are kept
-    capsys.readouterr()
-    # repair the shard: the rerun computes only what is missing, and matches a clean run
-    shutil.copy(shards / "training" / victim.name, victim)
-    assert _run("--input", str(tmp_path / "in"), "--artifacts", str(art), "--workers", "1") == 0
-    assert f"resuming, {len(partials)} of 3 shards already done" in capsys.readouterr().err
+    cmd = [sys.executable, "-m", "pipelines.cli", "run", "curate", "--input", str(data),
+           "--artifacts", str(art), "--workers", "1", "--no-progress"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while not list(art.glob("curate/.*.partial/parts/*")) and time.monotonic() < deadline:
+            assert proc.poll() is None, "the run finished before it could be killed"
+            time.sleep(0.005)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    done = len(list(art.glob("curate/.*.partial/parts/*")))
+    assert 1 <= done <= 2
+    assert not list(art.glob("curate/*/manifest.json"))  # nothing looks committed
+    assert main(["ls", "--artifacts", str(art)]) == 0
+    assert "no artifacts" in capsys.readouterr().out
+    assert _run("--input", str(data), "--artifacts", str(art), "--workers", "1") == 0
+    assert f"resuming, {done} of 3 shards already done" in capsys.readouterr().err
     clean = tmp_path / "clean"
-    assert _run("--input", str(shards / "training"), "--artifacts", str(clean), "--workers", "1") == 0
+    assert _run("--input", str(data), "--artifacts", str(clean), "--workers", "2") == 0
     (a, _), (b, _) = _report(art), _report(clean)
-    assert a.read_bytes() == b.read_bytes()
+    assert a.parent.name == b.parent.name and a.read_bytes() == b.read_bytes()
 
 
 @pytest.mark.parametrize("args, message", [
