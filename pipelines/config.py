@@ -53,6 +53,7 @@ CONSTRAINTS: dict[str, dict[str, Any]] = {
     "features.goal_endpoint_s": {"above": 0.0, "max": FUTURE_HORIZON_S},
     "features.samples_per_chunk": {"min": 1},
     "stats.robust_quantile": {"min": 0.0, "below": 0.5},
+    "stats.fit_split": {"min_len": 1},
     "pca.n_components": {"min": 1},
     "pca.chunk_size": {"min": 1},
 }

@@ -3,6 +3,6 @@
 
 from __future__ import annotations
 
-from pipelines.stages import curate
+from pipelines.stages import curate, features, latents, pca, stats
 
-STAGES = {m.STAGE: m for m in (curate,)}
+STAGES = {m.STAGE: m for m in (curate, features, stats, pca, latents)}

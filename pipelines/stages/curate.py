@@ -100,14 +100,14 @@ def plan_tasks(input_spec: str, split: str | None) -> tuple[Path, list[ShardTask
     return root, tasks
 
 
-def _ipc_bytes(table: pa.Table) -> bytes:
+def ipc_bytes(table: pa.Table) -> bytes:
     sink = io.BytesIO()
     with pa.ipc.new_file(sink, table.schema) as w:
         w.write_table(table)
     return sink.getvalue()
 
 
-def _read_ipc(data: bytes) -> pa.Table:
+def read_ipc(data: bytes) -> pa.Table:
     return pa.ipc.open_file(pa.BufferReader(data)).read_all()
 
 
@@ -140,12 +140,12 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
 
     def build(writer: ArtifactWriter) -> dict:
         def commit(key: str, table: pa.Table) -> int:
-            writer.write_partial_bytes(key, _ipc_bytes(table))
+            writer.write_partial_bytes(key, ipc_bytes(table))
             return table.num_rows
 
         run_tasks(STAGE, curate_shard, tasks, keys, writer.has_partial, commit, ctx.execution,
                   config=config, on_error=ctx.on_error)
-        table = pa.concat_tables([_read_ipc(writer.read_partial_bytes(k)) for k in keys])
+        table = pa.concat_tables([read_ipc(writer.read_partial_bytes(k)) for k in keys])
         pq.write_table(table, writer.out_dir / REPORT_FILE, compression="zstd")
         return _counts(table)
 

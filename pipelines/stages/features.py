@@ -1,0 +1,203 @@
+"""`pipelines run features`: kept curation rows -> sample store (Zarr) + sample index (Parquet).
+
+Artifact layout::
+
+    samples.zarr/<split>/<array>    one Zarr v3 array per name of features.schema, (N, ...)
+    index.parquet                   one row per sample, aligned with the arrays of its split
+
+Shards are Dask tasks; each returns its samples, which the driver keeps as a partial
+(uncompressed .npz, no pickle) so a killed run resumes. Assembly streams the partials in
+(split, shard, record, ego) order into the store, so peak memory is one shard's samples.
+"""
+
+from __future__ import annotations
+
+import io
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+import pyarrow.parquet as pq
+import zarr
+from zarr.codecs import BloscCodec
+
+from features.config import FeatureConfig
+from features.extract import extract_sample, prepare_scene
+from features.schema import SCHEMA_VERSION as SAMPLE_SCHEMA_VERSION
+from features.schema import sample_arrays
+from features.summary import sample_summary
+from pipelines.artifacts import ArtifactWriter, Manifest
+from pipelines.execution import run_tasks
+from pipelines.stages import curate
+from pipelines.stages.curate import ipc_bytes, read_ipc
+from pipelines.stages.base import RunContext, StageError, build_artifact
+from womd_curation.decode import decode_scenario
+from womd_curation.tfrecord import read_records
+
+STAGE = "features"
+SCHEMA_VERSION = 1
+STORE = "samples.zarr"
+INDEX_FILE = "index.parquet"
+# Largest uncompressed chunk: a chunk holds a multiple of samples_per_chunk samples.
+CHUNK_BYTES = 4 * 2**20
+_CODEC = BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")
+
+
+@dataclass(frozen=True)
+class FeatureTask:
+    """The kept (record, ego) pairs of one shard, in report order."""
+
+    split: str
+    shard: str
+    path: str
+    records: tuple[int, ...]
+    egos: tuple[int, ...]
+
+
+def features_shard(task: FeatureTask, config: dict) -> tuple[dict[str, np.ndarray], list[dict]]:
+    """Samples of one shard: stacked arrays (n, ...) and their index rows (a Dask task)."""
+    cfg = FeatureConfig.from_mapping(config)
+    wanted: dict[int, list[int]] = {}
+    for record, ego in zip(task.records, task.egos):
+        wanted.setdefault(record, []).append(ego)
+    samples, rows = [], []
+    for raw in read_records(task.path):
+        if raw.index not in wanted:
+            continue
+        scenario = decode_scenario(raw.data, path=task.path, offset=raw.offset,
+                                   record_index=raw.index)
+        scene = prepare_scene(scenario, cfg)
+        for ego in wanted[raw.index]:
+            try:
+                sample = extract_sample(scenario, ego, cfg, scene)
+            except ValueError as e:
+                raise StageError(f"{task.path} record {raw.index} at byte {raw.offset}: "
+                                 f"ego track {ego}: {e}") from None
+            samples.append(sample)
+            rows.append({"scenario_id": scenario.scenario_id, "shard": task.shard,
+                         "record_index": raw.index, "byte_offset": raw.offset,
+                         "ego_track_index": ego,
+                         "ego_object_id": int(scenario.tracks.object_id[ego])}
+                        | sample_summary(sample))
+    missing = len(task.records) - len(rows)
+    if missing:
+        raise StageError(f"{task.path}: {missing} kept records of the curation report are "
+                         f"not in the shard (was it changed after curation?)")
+    specs = sample_arrays(cfg)
+    arrays = {s.name: (np.stack([x[s.name] for x in samples]) if samples
+                       else np.zeros((0, *s.shape), s.dtype)) for s in specs}
+    return arrays, rows
+
+
+def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def _load_npz(data: bytes) -> dict[str, np.ndarray]:
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def plan_tasks(report: pl.DataFrame, input_root: Path) -> list[FeatureTask]:
+    kept = report.filter(pl.col("kept"))
+    tasks = []
+    for split, shard in report.select("split", "shard").unique(maintain_order=True).iter_rows():
+        rows = kept.filter((pl.col("split") == split) & (pl.col("shard") == shard))
+        tasks.append(FeatureTask(split, shard, str(input_root / shard),
+                                 tuple(rows["record_index"].to_list()),
+                                 tuple(rows["ego_track_index"].to_list())))
+    return tasks
+
+
+def _chunk_rows(spec, samples_per_chunk: int) -> int:
+    per_sample = int(np.prod(spec.shape, dtype=np.int64)) * spec.dtype.itemsize
+    return samples_per_chunk * max(1, CHUNK_BYTES // max(1, per_sample * samples_per_chunk))
+
+
+def _write_store(writer: ArtifactWriter, tasks: list[FeatureTask], keys: list[str],
+                 cfg: FeatureConfig) -> pl.DataFrame:
+    """Stream the partials into samples.zarr; return the sample index."""
+    specs = sample_arrays(cfg)
+    root = zarr.open_group(writer.out_dir / STORE, mode="w")
+    root.attrs["sample_schema_version"] = SAMPLE_SCHEMA_VERSION
+    sizes = Counter()
+    for task, key in zip(tasks, keys):
+        sizes[task.split] += len(task.records)
+    arrays = {}
+    for split in sizes:
+        group = root.create_group(split)
+        group.attrs["num_samples"] = sizes[split]
+        for s in specs:
+            arrays[split, s.name] = group.create_array(
+                s.name, shape=(sizes[split], *s.shape), dtype=s.dtype,
+                chunks=(min(max(sizes[split], 1), _chunk_rows(s, cfg.samples_per_chunk)),
+                        *s.shape), compressors=_CODEC, fill_value=0)
+    index, filled = [], Counter()
+    for task, key in zip(tasks, keys):
+        shard_arrays = _load_npz(writer.read_partial_bytes(f"{key}.npz"))
+        rows = read_ipc(writer.read_partial_bytes(f"{key}.rows")).to_pylist()
+        start = filled[task.split]
+        n = len(rows)
+        for s in specs:
+            if n:
+                arrays[task.split, s.name][start:start + n] = shard_arrays[s.name]
+        for i, row in enumerate(rows):
+            index.append({"sample_id": f"{row['scenario_id']}-{row['ego_object_id']}",
+                          "split": task.split, "sample_index": start + i} | row)
+        filled[task.split] += n
+    return pl.DataFrame(index, schema_overrides={"sample_index": pl.Int64}) if index else \
+        pl.DataFrame(schema={"sample_id": pl.String, "split": pl.String,
+                             "sample_index": pl.Int64})
+
+
+def run(ctx: RunContext) -> tuple[Manifest, bool]:
+    upstream = ctx.upstream_manifest(curate.STAGE)
+    config = ctx.section(STAGE)
+    try:
+        cfg = FeatureConfig.from_mapping(config)
+    except (TypeError, ValueError) as e:
+        raise StageError(f"features: {e}") from None
+    input_root = Path(upstream.extra["input_root"])
+    report = pl.read_parquet(ctx.store.path(curate.STAGE, upstream.fingerprint)
+                             / curate.REPORT_FILE)
+    tasks = plan_tasks(report, input_root)
+    for t in tasks:
+        if not Path(t.path).is_file():
+            raise StageError(f"{t.path}: shard of {upstream.ref} not found "
+                             f"(moved since curation?)")
+    inputs = {curate.STAGE: upstream.fingerprint}
+    keys = [f"{i:06d}" for i in range(len(tasks))]
+
+    def build(writer: ArtifactWriter) -> dict:
+        def commit(key: str, result) -> int:
+            arrays, rows = result
+            writer.write_partial_bytes(f"{key}.npz", _npz_bytes(arrays))
+            writer.write_partial_bytes(f"{key}.rows", ipc_bytes(pa.Table.from_pylist(rows)))
+            return len(rows)
+
+        run_tasks(STAGE, features_shard, tasks, keys,
+                  lambda k: writer.has_partial(f"{k}.rows"), commit, ctx.execution,
+                  config=config)
+        index = _write_store(writer, tasks, keys, cfg)
+        pq.write_table(index.to_arrow(), writer.out_dir / INDEX_FILE, compression="zstd")
+        store_bytes = sum(f.stat().st_size for f in (writer.out_dir / STORE).rglob("*")
+                          if f.is_file())
+        input_bytes = sum(s["size"] for s in upstream.inputs["shards"])
+        n = index.height
+        maneuvers = (dict(sorted(Counter(index["maneuver"].to_list()).items()))
+                     if n else {})
+        return {"samples": n,
+                "samples_by_split": dict(sorted(Counter(index["split"].to_list()).items())),
+                "maneuvers": maneuvers, "store_bytes": store_bytes,
+                "bytes_per_sample": round(store_bytes / n, 1) if n else 0,
+                "store_to_input_ratio": round(store_bytes / input_bytes, 5) if input_bytes else 0}
+
+    return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
+
+
+__all__ = ["FeatureTask", "INDEX_FILE", "STAGE", "STORE", "features_shard", "run"]

@@ -1,0 +1,72 @@
+"""`pipelines run pca`: PCA of the normalised training futures (float64, streamed), the
+latent min/max, the trajectory codec, and the latent-space analysis (table + figures)."""
+
+from __future__ import annotations
+
+import polars as pl
+
+from latent.analysis import DEFAULT_KS, format_table, records_to_columns, \
+    reconstruction_table_from_chunks
+from latent.codec import TrajectoryCodec
+from latent.figures import plot_latent_anatomy, plot_reconstruction
+from latent.fit import fit_latent_range, fit_pca_stream
+from latent.isotropic import IsotropicStats
+from latent.pca import PCAConfig
+from pipelines.artifacts import ArtifactWriter, Manifest
+from pipelines.stages import samples, stats
+from pipelines.stages.base import RunContext, StageError, build_artifact
+
+STAGE = "pca"
+SCHEMA_VERSION = 1
+CODEC_DIR = "codec"
+ANALYSIS_FILE = "analysis.parquet"
+
+
+def run(ctx: RunContext) -> tuple[Manifest, bool]:
+    stats_manifest = ctx.upstream_manifest(stats.STAGE)
+    features = ctx.store.resolve(f"{samples.FEATURES_STAGE}@"
+                                 f"{stats_manifest.inputs[samples.FEATURES_STAGE]}")
+    config = ctx.section(STAGE)
+    inputs = {stats.STAGE: stats_manifest.fingerprint,
+              samples.FEATURES_STAGE: features.fingerprint}
+    fit_split = stats_manifest.config["fit_split"]
+
+    def build(writer: ArtifactWriter) -> dict:
+        iso = IsotropicStats.load_json(ctx.store.path(stats.STAGE, stats_manifest.fingerprint)
+                                       / stats.STATS_FILE)
+        group = samples.fit_split(ctx.store, features, fit_split)
+        chunk = int(config["chunk_size"])
+        pca_cfg = PCAConfig(n_components=int(config["n_components"]), whiten=bool(config["whiten"]))
+        try:
+            basis = fit_pca_stream(samples.iter_futures(group, chunk), iso, pca_cfg)
+        except ValueError as e:
+            raise StageError(f"pca: cannot fit on {features.ref}/{fit_split}: {e}") from None
+        latent_range = fit_latent_range(samples.iter_futures(group, chunk), iso, basis)
+        codec = TrajectoryCodec(iso, basis, latent_range)
+        codec.save(writer.out_dir / CODEC_DIR)
+        counts = {"n_components": basis.n_components, "fit_samples": basis.n_samples,
+                  "variance_kept": basis.cumulative_explained_variance_ratio(basis.n_components)}
+        ks = [k for k in DEFAULT_KS if k <= basis.n_features]
+        tables = []
+        for split in samples.splits(ctx.store, features):
+            records = reconstruction_table_from_chunks(
+                samples.iter_futures(samples.open_split(ctx.store, features, split), chunk),
+                iso, basis, ks, complete_only=True)
+            tables.append(pl.DataFrame(records_to_columns(records)).with_columns(
+                pl.lit(split).alias("split")))
+            (writer.out_dir / f"analysis_{split}.md").write_text(format_table(records) + "\n")
+            at_k = next(r for r in records if r.n_components == basis.n_components) \
+                if basis.n_components in ks else None
+            if at_k is not None:
+                counts[f"{split}_mean_error_m"] = at_k.mean_error_m
+                counts[f"{split}_max_error_m"] = at_k.max_error_m
+            if split == fit_split:
+                plot_reconstruction(records, writer.out_dir / "reconstruction.png",
+                                    mark_k=basis.n_components)
+        pl.concat(tables).write_parquet(writer.out_dir / ANALYSIS_FILE)
+        future = group["future"][: min(group["future"].shape[0], 4096)]
+        valid = group["future_valid"][: future.shape[0]]
+        plot_latent_anatomy(codec, future, writer.out_dir / "latent_anatomy.png", valid)
+        return counts
+
+    return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
