@@ -42,7 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_run_options(run)
     demo = sub.add_parser("demo", help="synthetic shards -> every stage, with a summary")
     demo.add_argument("--out", default="demo_out", help="folder for shards, artifacts and figures")
-    demo.add_argument("--scenarios", type=int, default=64)
+    demo.add_argument("--scenarios", type=int, default=256, help="training scenarios (validation: a quarter)")
     demo.add_argument("--workers", type=int, default=2)
     synth = sub.add_parser("synth", help="write synthetic WOMD-format shards")
     synth.add_argument("--out", required=True)
@@ -51,6 +51,14 @@ def _parser() -> argparse.ArgumentParser:
     synth.add_argument("--seed", type=int, default=0)
     synth.add_argument("--size", choices=("small", "real"), default="small",
                        help="small: fast test scenes; real: WOMD-sized scenes (~1 MB records)")
+    plot = sub.add_parser("plot", help="figures of a committed artifact")
+    plot.add_argument("what", choices=("samples",))
+    plot.add_argument("--n", type=int, default=6)
+    plot.add_argument("--out", required=True)
+    plot.add_argument("--split", default=None)
+    plot.add_argument("--from", dest="ref", default="features", help="features[@FINGERPRINT]")
+    plot.add_argument("--artifacts", default=None)
+    plot.add_argument("--config", default=None)
     for name, text in (("ls", "list artifacts"), ("show", "show a manifest and its lineage"),
                        ("verify", "check artifact files against their manifests")):
         p = sub.add_parser(name, help=text)
@@ -141,6 +149,18 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plot(args: argparse.Namespace) -> int:
+    from pipelines.plots import plot_store_samples
+
+    store = _store(args, load_config(args.config))
+    m = store.resolve(args.ref) if "@" in args.ref else store.latest(args.ref)
+    if m is None or m.stage != "features":
+        raise StageError(f"no committed features artifact {args.ref!r} in {store.root}")
+    paths = plot_store_samples(store, m, Path(args.out), args.n, args.split)
+    print(f"wrote {len(paths)} figures to {args.out}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipelines.demo import run_demo
 
@@ -148,7 +168,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"run": cmd_run, "ls": cmd_ls, "show": cmd_show, "verify": cmd_verify,
-            "synth": cmd_synth, "demo": cmd_demo}
+            "synth": cmd_synth, "demo": cmd_demo, "plot": cmd_plot}
 
 
 class _StderrHandler(logging.StreamHandler):

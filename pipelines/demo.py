@@ -8,11 +8,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import polars as pl
-
 from pipelines.artifacts import ArtifactStore
 from pipelines.config import load_config
 from pipelines.execution import Execution
+from pipelines.plots import plot_store_samples
 from pipelines.stages import STAGES
 from pipelines.stages.base import RunContext
 from womd_curation.synthetic import SyntheticConfig, generate_shards
@@ -27,25 +26,40 @@ def _make_shards(root: Path, scenarios: int) -> Path:
     return root
 
 
-def _summary(ctx: RunContext, manifests: dict) -> list[str]:
+def _summary(ctx: RunContext, manifests: dict, figures: list[Path]) -> list[str]:
     lines = []
-    cur = manifests.get("curate")
-    if cur is not None:
-        c = cur.counts
-        reasons = ", ".join(f"{r} {n}" for r, n in c["rejected_by_reason"].items()) or "none"
-        lines.append(f"curate   {c['records']} records read: {c['kept']} kept, "
-                     f"{c['rejected']} rejected ({reasons}), {c['corrupt']} corrupt")
-        report = ctx.store.path("curate", cur.fingerprint) / "curation.parquet"
-        per_split = (pl.read_parquet(report).group_by("split")
-                     .agg(pl.col("kept").sum().alias("kept"), pl.len().alias("rows"))
-                     .sort("split"))
-        for split, kept, rows in per_split.iter_rows():
-            lines.append(f"         {split}: {kept}/{rows} kept")
-        lines.append(f"         report: {report}")
+    c = manifests["curate"].counts
+    reasons = ", ".join(f"{r} {n}" for r, n in c["rejected_by_reason"].items()) or "none"
+    lines.append(f"curate    {c['records']} records read: {c['kept']} kept, {c['rejected']} "
+                 f"rejected ({reasons}), {c['corrupt']} corrupt")
+    report = ctx.store.path("curate", manifests["curate"].fingerprint) / "curation.parquet"
+    lines.append(f"          report: {report}")
+    f = manifests["features"].counts
+    per_split = ", ".join(f"{s} {n}" for s, n in f["samples_by_split"].items())
+    maneuvers = ", ".join(f"{m} {n}" for m, n in f["maneuvers"].items())
+    lines.append(f"features  {f['samples']} samples written ({per_split}); {maneuvers}")
+    lines.append(f"          {f['bytes_per_sample']:.0f} bytes/sample, store = "
+                 f"{100 * f['store_to_input_ratio']:.2f}% of the input shards")
+    s = manifests["stats"].counts
+    lines.append(f"stats     isotropic bounds [{s['min_m']:.2f}, {s['max_m']:.2f}] m over "
+                 f"{s['n_samples']} training futures")
+    p = manifests["pca"].counts
+    errors = ", ".join(f"{k.removesuffix('_mean_error_m')} {v:.3f} m" for k, v in p.items()
+                       if k.endswith("_mean_error_m"))
+    lines.append(f"pca       {p['n_components']} components keep "
+                 f"{p['variance_kept']:.6f} of the variance ({p['fit_samples']} complete "
+                 f"training futures); mean reconstruction error {errors}")
+    z = manifests["latents"].counts
+    lines.append("latents   " + ", ".join(f"{s} {v['samples']}" for s, v in z.items()))
+    pca_dir = ctx.store.path("pca", manifests["pca"].fingerprint)
+    lines.append(f"figures   {pca_dir / 'reconstruction.png'}")
+    lines.append(f"          {pca_dir / 'latent_anatomy.png'}")
+    if figures:
+        lines.append(f"          {len(figures)} sample figures in {figures[0].parent}")
     return lines
 
 
-def run_demo(out: Path, scenarios: int = 64, workers: int = 2) -> int:
+def run_demo(out: Path, scenarios: int = 256, workers: int = 2) -> int:
     out.mkdir(parents=True, exist_ok=True)
     shards = _make_shards(out / "shards", scenarios)
     config = load_config(None, [])
@@ -56,7 +70,8 @@ def run_demo(out: Path, scenarios: int = 64, workers: int = 2) -> int:
         manifest, hit = stage.run(ctx)
         manifests[name] = manifest
         print(f"{manifest.ref}: {'cache hit' if hit else f'built in {manifest.wall_time_s:.1f} s'}")
+    figures = plot_store_samples(ctx.store, manifests["features"], out / "figures", n=6)
     print("\nsummary")
-    for line in _summary(ctx, manifests):
+    for line in _summary(ctx, manifests, figures):
         print(line)
     return 0
