@@ -1,0 +1,196 @@
+"""One training sample in the ego frame from a decoded WOMD scenario.
+
+Frame: origin at the ego's centre at the current step (``scenario.current_time_index``), x
+along its heading there (WOMD headings are unwrapped in the data; they are wrapped first), y
+to the left. Positions are translated and rotated, velocities rotated, headings made relative
+to the ego's current heading. Units: metres, m/s, radians. The array layout is
+:mod:`features.schema` (``sample_arrays(config)``); padding is zeros with its mask False.
+
+- ego_history: steps current-10 .. current (steps before 0 or invalid: zeros, invalid).
+- agents: the other tracks valid at the current step with a finite state there, inside the
+  box x in [-agent_box_behind_m, agent_box_ahead_m], |y| <= agent_box_side_m (edges
+  included), nearest (Euclidean distance of their centre to the ego's) first, ties by track
+  order; the first A of them. Only the current state is encoded.
+- map: the P nearest polyline pieces of the configured kinds (see features.polylines), each
+  resampled to K points; the traffic-signal state is that of the current step.
+- future: steps current+1 .. current+80. ``future_valid`` is the truth. ``future`` and
+  ``future_heading`` are filled where the truth is missing: gaps between the current step and
+  the last valid future step are linearly interpolated (headings on the unwrapped angle), and
+  steps after the last valid one hold the last valid value (the current state when no future
+  step is valid), so training targets never jump to the origin.
+- goals: goal_route[i] / goal_endpoint = future at the configured offsets (1..5 s and 8 s by
+  default). A goal is valid when its step is valid or inside an interpolated gap (not after
+  the last valid step); an invalid goal is zeros. The goal is an oracle taken from the logged
+  future.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from features.config import FUTURE_STEPS, HISTORY_STEPS, FeatureConfig
+from features.parked import LaneSegments, parked_flags
+from features.polylines import MapPolylines
+from features.schema import sample_arrays
+from womd_curation.scenario import ObjectType, Scenario
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """What the samples of one scenario share (build with :func:`prepare_scene`).
+
+    Attributes:
+        scenario: the decoded scenario.
+        config: the config it was prepared for.
+        heading: (T, S) float64 wrapped headings.
+        polylines: the map features of the configured kinds, flattened.
+        lanes: lane segments for the causal parked rule (None for "full_track").
+    """
+
+    scenario: Scenario
+    config: FeatureConfig
+    heading: np.ndarray
+    polylines: MapPolylines
+    lanes: LaneSegments | None
+
+
+def prepare_scene(scenario: Scenario, config: FeatureConfig) -> Scene:
+    """Per-scenario work shared by all its egos (map flattening, lane segments)."""
+    lanes = (LaneSegments.from_map(scenario.map_features)
+             if config.parked_rule == "causal" else None)
+    polylines = MapPolylines.build(scenario.map_features, scenario.signals,
+                                   scenario.current_time_index, config.map_feature_types)
+    return Scene(scenario, config, scenario.tracks.wrapped_heading(), polylines, lanes)
+
+
+def empty_sample(config: FeatureConfig) -> dict[str, np.ndarray]:
+    """A sample of zeros / False with the schema's shapes and dtypes."""
+    return {s.name: np.zeros(s.shape, s.dtype) for s in sample_arrays(config)}
+
+
+def extract_sample(scenario: Scenario, ego_track_index: int, config: FeatureConfig,
+                   scene: Scene | None = None) -> dict[str, np.ndarray]:
+    """The sample of one ego track: a dict name -> array as in ``sample_arrays(config)``.
+
+    Args:
+        scenario: the decoded scenario.
+        ego_track_index: index of the ego in ``scenario.tracks``.
+        config: the feature parameters.
+        scene: ``prepare_scene(scenario, config)``, to share its work between the egos of
+            one scenario; built here when None.
+
+    Raises:
+        ValueError: the index names no track, or the ego is not valid with a finite state at
+            the current step (the frame is undefined); curation rejects such egos.
+    """
+    if scene is None:
+        scene = prepare_scene(scenario, config)
+    elif scene.scenario is not scenario or scene.config != config:
+        raise ValueError("extract_sample: scene was prepared for another scenario or config")
+    t = scenario.tracks
+    num_tracks, num_steps = t.num_tracks, t.num_steps
+    cur = int(scenario.current_time_index)
+    e = int(ego_track_index)
+    if not 0 <= e < num_tracks:
+        raise ValueError(f"ego track index {e} out of range (0..{num_tracks - 1})")
+    if not (0 <= cur < num_steps and t.valid[e, cur]):
+        raise ValueError(f"ego track {e} is not valid at the current step {cur}")
+    x0, y0, h0 = float(t.x[e, cur]), float(t.y[e, cur]), float(scene.heading[e, cur])
+    if not np.isfinite([x0, y0, h0]).all():
+        raise ValueError(f"ego track {e} has a non-finite state at the current step {cur}")
+    c0, s0 = np.cos(h0), np.sin(h0)
+
+    def to_ego(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        dx, dy = x - x0, y - y0
+        return c0 * dx + s0 * dy, -s0 * dx + c0 * dy
+
+    def rotate(vx: np.ndarray, vy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return c0 * vx + s0 * vy, -s0 * vx + c0 * vy
+
+    out = empty_sample(config)
+
+    # Ego history, steps cur-10 .. cur.
+    steps = np.arange(cur - HISTORY_STEPS + 1, cur + 1)
+    inside = (steps >= 0) & (steps < num_steps)
+    sc = np.clip(steps, 0, num_steps - 1)
+    valid = inside & t.valid[e, sc]
+    hx, hy = to_ego(t.x[e, sc], t.y[e, sc])
+    dh = scene.heading[e, sc] - h0
+    hvx, hvy = rotate(t.velocity_x[e, sc].astype(np.float64),
+                      t.velocity_y[e, sc].astype(np.float64))
+    hist = np.stack([hx, hy, np.cos(dh), np.sin(dh), hvx, hvy], axis=1)
+    valid &= np.isfinite(hist).all(axis=1)
+    out["ego_history"][valid] = hist[valid]
+    out["ego_history_valid"][:] = valid
+
+    # Agents.
+    ax_, ay_ = to_ego(t.x[:, cur], t.y[:, cur])
+    state = np.stack([t.heading[:, cur], t.velocity_x[:, cur], t.velocity_y[:, cur],
+                      t.length[:, cur], t.width[:, cur]], axis=1)
+    ok = (t.valid[:, cur] & np.isfinite(ax_) & np.isfinite(ay_) & np.isfinite(state).all(axis=1)
+          & (ax_ >= -config.agent_box_behind_m) & (ax_ <= config.agent_box_ahead_m)
+          & (np.abs(ay_) <= config.agent_box_side_m))
+    ok[e] = False
+    cand = np.flatnonzero(ok)
+    dist = np.hypot(ax_[cand], ay_[cand])
+    sel = cand[np.argsort(dist, kind="stable")[:config.num_agents]]
+    n = sel.size
+    if n:
+        avx, avy = rotate(t.velocity_x[sel, cur].astype(np.float64),
+                          t.velocity_y[sel, cur].astype(np.float64))
+        yaw = scene.heading[sel, cur] - h0
+        otype = t.object_type[sel]
+        parked = parked_flags(t, sel, cur, config, lanes=scene.lanes)
+        agents = np.stack([ax_[sel], ay_[sel], avx, avy, np.cos(yaw), np.sin(yaw),
+                           t.length[sel, cur], t.width[sel, cur],
+                           otype == ObjectType.VEHICLE, otype == ObjectType.PEDESTRIAN,
+                           parked], axis=1)
+        out["agents"][:n] = agents
+        out["agents_valid"][:n] = True
+
+    # Map.
+    pts, dirs, attrs = scene.polylines.nearest_pieces(
+        np.array([x0, y0]), config.num_map_polylines, config.points_per_polyline,
+        config.map_polyline_max_length_m)
+    m = pts.shape[0]
+    if m:
+        mx, my = to_ego(pts[..., 0], pts[..., 1])
+        dx, dy = rotate(dirs[..., 0], dirs[..., 1])
+        k = config.points_per_polyline
+        out["map"][:m] = np.concatenate(
+            [np.stack([mx, my, dx, dy], axis=-1),
+             np.broadcast_to(attrs[:, None, :], (m, k, attrs.shape[1]))], axis=-1)
+        out["map_valid"][:m] = True
+
+    # Future, goals.
+    fsteps = np.arange(cur + 1, cur + 1 + FUTURE_STEPS)
+    inside = fsteps < num_steps
+    fc = np.clip(fsteps, 0, num_steps - 1)
+    fx, fy = to_ego(t.x[e, fc], t.y[e, fc])
+    fh = scene.heading[e, fc] - h0
+    truth = inside & t.valid[e, fc] & np.isfinite(fx) & np.isfinite(fy) & np.isfinite(fh)
+    known = np.concatenate([[0], np.flatnonzero(truth) + 1])  # 0 = the current step
+    kx = np.concatenate([[0.0], fx[truth]])
+    ky = np.concatenate([[0.0], fy[truth]])
+    kh = np.unwrap(np.concatenate([[0.0], _wrap(fh[truth])]))
+    q = np.arange(1, FUTURE_STEPS + 1)
+    out["future"][:] = np.stack([np.interp(q, known, kx), np.interp(q, known, ky)], axis=1)
+    out["future_heading"][:] = _wrap(np.interp(q, known, kh))
+    out["future_valid"][:] = truth
+    last_known = int(known[-1])  # future step (1..80) of the last valid state, 0 if none
+
+    route_steps = np.asarray(config.goal_route_steps)
+    gvalid = route_steps <= last_known
+    out["goal_route"][gvalid] = out["future"][route_steps[gvalid] - 1]
+    out["goal_route_valid"][:] = gvalid
+    if config.goal_endpoint_step <= last_known:
+        out["goal_endpoint"][:] = out["future"][config.goal_endpoint_step - 1]
+        out["goal_endpoint_valid"][...] = True
+    return out
+

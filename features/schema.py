@@ -1,0 +1,87 @@
+"""The public per-sample array schema: names, channel layouts, shapes and dtypes.
+
+One sample is a dict of fixed-shape arrays (features float32, masks bool). The sample store
+holds one Zarr array per name with a leading sample axis N: e.g. ``agents`` is (N, A, 11).
+Everything is in the ego frame at the current step: origin at the ego centre, x along the ego
+heading, y to its left; metres, m/s, radians. Padding (invalid entries) is all zeros.
+
+Channel layouts (last axis):
+
+- ``ego_history`` (11, 6), steps current-10 .. current: EGO_CHANNELS.
+- ``agents`` (A, 11): AGENT_CHANNELS. vx, vy are the agent's own velocity rotated into the
+  ego frame (not relative to the ego's); yaw is its heading relative to the ego's.
+  Types: vehicle (1, 0), pedestrian (0, 1); cyclists and "other"/unset tracks are (0, 0).
+  is_parked is 0 or 1 (vehicles only; see features.parked).
+- ``map`` (P, K, 17) with K = points_per_polyline: MAP_CHANNELS per point. Per-polyline values
+  (kind one-hot, type code, signal) are repeated on its K points. dir_cos / dir_sin are the
+  unit direction of the original polyline segment the point lies on (0, 0 only for a
+  polyline of zero length). type_code is LaneType for lanes, RoadLineType for road lines,
+  RoadEdgeType for road edges, 0 otherwise. The signal channels are those of lanes with a
+  traffic-signal lane state at the current step: has_signal 1, then one of signal_stop
+  (ARROW_STOP, STOP, FLASHING_STOP), signal_caution (ARROW_CAUTION, CAUTION,
+  FLASHING_CAUTION), signal_go (ARROW_GO, GO) or none of them (UNKNOWN), and signal_state the
+  raw TrafficSignalLaneState.State code (0..8); all 0 for features without a state.
+- ``goal_route`` (G, 2), ``goal_endpoint`` (2,): x, y.
+- ``future`` (80, 2), steps current+1 .. current+80: x, y. ``future_heading`` (80,): heading
+  relative to the ego's current heading, wrapped to [-pi, pi).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from features.config import FUTURE_STEPS, HISTORY_STEPS, FeatureConfig
+
+SCHEMA_VERSION = 1
+
+EGO_CHANNELS = ("x", "y", "cos_heading", "sin_heading", "vx", "vy")
+AGENT_CHANNELS = ("x", "y", "vx", "vy", "cos_yaw", "sin_yaw", "length", "width",
+                  "is_vehicle", "is_pedestrian", "is_parked")
+MAP_KIND_CHANNELS = ("is_lane", "is_road_line", "is_road_edge", "is_stop_sign",
+                     "is_crosswalk", "is_speed_bump", "is_driveway")
+MAP_CHANNELS = ("x", "y", "dir_cos", "dir_sin", *MAP_KIND_CHANNELS, "type_code",
+                "has_signal", "signal_stop", "signal_caution", "signal_go", "signal_state")
+
+AGENT_IS_PARKED = AGENT_CHANNELS.index("is_parked")
+
+
+class ArraySpec(NamedTuple):
+    """One array of a sample: its name, per-sample shape and dtype."""
+
+    name: str
+    shape: tuple[int, ...]
+    dtype: np.dtype
+
+
+def sample_arrays(config: FeatureConfig | None = None) -> tuple[ArraySpec, ...]:
+    """The canonical arrays of one sample, in store order, for a config (default: defaults).
+
+    The store array for a spec has shape (N, *spec.shape) and dtype spec.dtype.
+    """
+    c = config or FeatureConfig()
+    f32, b = np.dtype(np.float32), np.dtype(np.bool_)
+    a, p, k = c.num_agents, c.num_map_polylines, c.points_per_polyline
+    g = len(c.goal_route_offsets_s)
+    return (
+        ArraySpec("ego_history", (HISTORY_STEPS, len(EGO_CHANNELS)), f32),
+        ArraySpec("ego_history_valid", (HISTORY_STEPS,), b),
+        ArraySpec("agents", (a, len(AGENT_CHANNELS)), f32),
+        ArraySpec("agents_valid", (a,), b),
+        ArraySpec("map", (p, k, len(MAP_CHANNELS)), f32),
+        ArraySpec("map_valid", (p,), b),
+        ArraySpec("goal_route", (g, 2), f32),
+        ArraySpec("goal_route_valid", (g,), b),
+        ArraySpec("goal_endpoint", (2,), f32),
+        ArraySpec("goal_endpoint_valid", (), b),
+        ArraySpec("future", (FUTURE_STEPS, 2), f32),
+        ArraySpec("future_heading", (FUTURE_STEPS,), f32),
+        ArraySpec("future_valid", (FUTURE_STEPS,), b),
+    )
+
+
+SAMPLE_ARRAYS: tuple[ArraySpec, ...] = sample_arrays()
+"""The arrays for the default config (use sample_arrays(config) for any other)."""
+
+SAMPLE_ARRAY_NAMES: tuple[str, ...] = tuple(s.name for s in SAMPLE_ARRAYS)

@@ -1,0 +1,149 @@
+"""Map polylines on hand-built maps: resampling, splitting, degenerate input, selection,
+kinds and signals."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from features import MAP_CHANNELS, FeatureConfig, extract_sample
+from test_features_util import LANE, lane_points, make_scenario, make_signals, moving_track
+from womd_curation import FeatureKind, SignalState
+
+C = {n: i for i, n in enumerate(MAP_CHANNELS)}
+EGO = moving_track(0, 0, 0.0, 5.0)  # at the origin heading +x: ego frame = world frame
+
+
+def sample(features, signals=None, **cfg):
+    config = FeatureConfig(**cfg)
+    return extract_sample(make_scenario([EGO], features, signals), 0, config)
+
+
+def valid_map(smp):
+    return smp["map"][smp["map_valid"]]
+
+
+def test_l_shaped_lane_even_arc_length():
+    # (0,0) -> (10,0) -> (10,10): 20 m, given by 3 vertices only.
+    smp = sample([(LANE, 2, [(0, 0), (10, 0), (10, 10)])], num_map_polylines=4)
+    m = valid_map(smp)
+    assert m.shape[0] == 1
+    s = np.linspace(0, 20, 10)
+    expect = np.where(s[:, None] <= 10, np.stack([s, 0 * s], 1),
+                      np.stack([10 + 0 * s, s - 10], 1))
+    np.testing.assert_allclose(m[0, :, :2], expect, atol=1e-5)
+    # Direction of the segment each point lies on (the corner point, s = 10 exactly, is not
+    # a sample: 20 / 9 steps).
+    np.testing.assert_allclose(m[0, :, 2:4], np.where(s[:, None] < 10, [1, 0], [0, 1]), atol=1e-6)
+
+
+def test_long_polyline_split_into_equal_pieces():
+    smp = sample([(LANE, 2, lane_points(-25, 0, 25, 0))], map_polyline_max_length_m=20.0)
+    m = valid_map(smp)
+    assert m.shape[0] == 3  # ceil(50 / 20) pieces of 16.67 m
+    starts = np.sort(m[:, 0, 0])
+    np.testing.assert_allclose(starts, [-25, -25 + 50 / 3, -25 + 100 / 3], atol=1e-4)
+    np.testing.assert_allclose(np.diff(m[:, :, 0], axis=1), 50 / 3 / 9, atol=1e-4)
+    # Nearest first: the middle piece holds the ego.
+    np.testing.assert_allclose(m[0, 0, 0], -25 + 50 / 3, atol=1e-4)
+    whole = valid_map(sample([(LANE, 2, lane_points(-25, 0, 25, 0))],
+                             map_polyline_max_length_m=0.0))
+    assert whole.shape[0] == 1
+    np.testing.assert_allclose(whole[0, :, 0], np.linspace(-25, 25, 10), atol=1e-4)
+
+
+def test_degenerate_polylines_are_finite():
+    feats = [
+        (LANE, 2, [(0, 1), (0, 1), (5, 1), (5, 1), (5, 1), (10, 1), (10, 1)]),  # duplicates
+        (LANE, 2, [(3, 3)]),                 # a single point
+        (LANE, 2, [(4, 4), (4, 4), (4, 4)]),  # zero length
+        (FeatureKind.STOP_SIGN, 0, [(6, -2)]),
+        (FeatureKind.STOP_SIGN, 0, np.zeros((0, 2))),  # no position: skipped
+        (FeatureKind.CROSSWALK, 0, [(20, -2), (24, -2), (24, 2), (20, 2)]),
+    ]
+    smp = sample(feats, map_feature_types=("lane", "stop_sign", "crosswalk"))
+    m = smp["map"]
+    assert np.isfinite(m).all()
+    assert int(smp["map_valid"].sum()) == 5
+    by_first = {tuple(np.round(p[0, :2], 3)): p for p in valid_map(smp)}
+    dup = by_first[(0.0, 1.0)]
+    np.testing.assert_allclose(dup[:, 0], np.linspace(0, 10, 10), atol=1e-5)
+    np.testing.assert_allclose(dup[:, 2:4], np.broadcast_to([1, 0], (10, 2)), atol=1e-6)
+    for key in ((3.0, 3.0), (4.0, 4.0), (6.0, -2.0)):
+        p = by_first[key]
+        np.testing.assert_allclose(p[:, :2], np.broadcast_to(key, (10, 2)))
+        assert not p[:, 2:4].any()
+    stop = by_first[(6.0, -2.0)]
+    assert stop[0, C["is_stop_sign"]] == 1 and stop[0, C["is_lane"]] == 0
+    cw = by_first[(20.0, -2.0)]
+    assert cw[0, C["is_crosswalk"]] == 1
+    # The ring is closed: 16 m perimeter, first point = last point, 16/9 m apart.
+    np.testing.assert_allclose(cw[-1, :2], cw[0, :2], atol=1e-5)
+    np.testing.assert_allclose(np.abs(np.diff(cw[:, :2], axis=0)).sum(1), 16 / 9, atol=1e-5)
+
+
+def test_nearest_selection_matches_brute_force():
+    rng = np.random.default_rng(3)
+    feats, mins = [], []
+    for _ in range(40):
+        c = rng.uniform(-60, 60, 2)
+        a = rng.uniform(0, 2 * np.pi)
+        pts = lane_points(*c, *(c + rng.uniform(2, 15) * np.array([np.cos(a), np.sin(a)])))
+        feats.append((LANE, 2, pts))
+        mins.append(np.hypot(pts[:, 0], pts[:, 1]).min())
+    smp = sample(feats, num_map_polylines=12)
+    m = valid_map(smp)
+    assert m.shape[0] == 12
+    order = np.argsort(mins, kind="stable")[:12]
+    expect_first = np.array([feats[i][2][0] for i in order])
+    np.testing.assert_allclose(m[:, 0, :2], expect_first, atol=1e-5)
+
+
+def test_padding_and_empty_map():
+    smp = sample([(LANE, 2, lane_points(0, 0, 10, 0))], num_map_polylines=5)
+    np.testing.assert_array_equal(smp["map_valid"], [True, False, False, False, False])
+    assert not smp["map"][1:].any()
+    none = sample([])
+    assert not none["map_valid"].any() and not none["map"].any()
+
+
+def test_kinds_selection_and_type_code():
+    feats = [(LANE, 1, lane_points(0, 0, 10, 0)),
+             (FeatureKind.ROAD_LINE, 7, lane_points(0, 2, 10, 2)),
+             (FeatureKind.ROAD_EDGE, 1, lane_points(0, -4, 10, -4))]
+    lanes_only = valid_map(sample(feats))
+    assert lanes_only.shape[0] == 1 and (lanes_only[..., C["type_code"]] == 1).all()
+    allk = valid_map(sample(feats, map_feature_types=("lane", "road_line", "road_edge")))
+    assert allk.shape[0] == 3
+    kinds = allk[:, 0, C["is_lane"]:C["is_driveway"] + 1]
+    np.testing.assert_array_equal(kinds.sum(1), 1)
+    np.testing.assert_array_equal(allk[:, 0, C["type_code"]], [1, 7, 1])  # by distance
+
+
+@pytest.mark.parametrize("state, group", [(SignalState.STOP, "signal_stop"),
+                                          (SignalState.ARROW_CAUTION, "signal_caution"),
+                                          (SignalState.GO, "signal_go"),
+                                          (SignalState.UNKNOWN, None)])
+def test_signal_state_of_the_current_step(state, group):
+    feats = [(LANE, 2, lane_points(0, 0, 10, 0), 7), (LANE, 2, lane_points(0, 3, 10, 3), 8)]
+    sig = make_signals([(9, 7, SignalState.GO), (10, 7, int(state)), (11, 7, SignalState.GO),
+                        (10, 99, SignalState.STOP)])
+    m = valid_map(sample(feats, sig))
+    lane7, lane8 = m[0], m[1]
+    assert (lane7[:, C["has_signal"]] == 1).all()
+    assert (lane7[:, C["signal_state"]] == int(state)).all()
+    for g in ("signal_stop", "signal_caution", "signal_go"):
+        assert (lane7[:, C[g]] == (g == group)).all()
+    assert not lane8[:, C["has_signal"]:].any()
+
+
+def test_non_finite_points_and_states_are_skipped():
+    from test_features_util import track
+    feats = [(LANE, 2, [(0, 1), (np.nan, 1), (10, 1)]), (LANE, 2, lane_points(0, 3, 10, 3))]
+    bad_agent = track(5, 0, np.nan)
+    scn = make_scenario([EGO, bad_agent, track(8, 0, 0.0)], feats)
+    smp = extract_sample(scn, 0, FeatureConfig())
+    for arr in smp.values():
+        assert not arr.dtype.kind == "f" or np.isfinite(arr).all()
+    assert int(smp["map_valid"].sum()) == 1 and smp["map"][0, 0, 1] == 3.0
+    assert int(smp["agents_valid"].sum()) == 1 and smp["agents"][0, 0] == 8.0
