@@ -178,3 +178,34 @@ def test_empty_record_is_an_empty_scenario():
     got = decode_scenario(b"")
     assert isinstance(got, Scenario) and got.num_tracks == 0 and got.num_map_features == 0
     assert got.tracks.x.shape == (0, 0)
+
+
+def test_decoding_without_the_map_keeps_tracks_ids_and_kinds(real_record_bytes):
+    full = decode_scenario(real_record_bytes)
+    lite = decode_scenario(real_record_bytes, with_map=False)
+    assert_same(lite.tracks, full.tracks)
+    assert lite.num_map_features == full.num_map_features == 301
+    np.testing.assert_array_equal(lite.map_features.feature_id, full.map_features.feature_id)
+    np.testing.assert_array_equal(lite.map_features.kind, full.map_features.kind)
+    assert len(lite.map_features.points) == 0 and len(lite.signals.lane) == 0
+    assert lite.signals.num_steps == 91
+
+
+def test_fast_path_handles_negative_and_large_varints():
+    s = pb.Scenario(scenario_id="v", current_time_index=1, sdc_track_index=-3)
+    s.timestamps_seconds.extend([0.0, 0.1])
+    for tid in (-7, 5, 300, 2**31 - 1):
+        t = s.tracks.add(id=tid, object_type=1)
+        t.states.add(center_x=1.0, center_y=2.0, center_z=3.0, length=4.0, width=2.0,
+                     height=1.5, heading=-0.5, velocity_x=0.25, velocity_y=-0.25, valid=True)
+        t.states.add(center_z=-1.0, valid=False)
+    lane = s.map_features.add(id=2**40).lane
+    lane.polyline.add(x=1.0, y=2.0, z=3.0)
+    lane.entry_lanes.extend([-1, 2**35])
+    s.dynamic_map_states.add().lane_states.add(lane=2**20, state=4).stop_point.CopyFrom(
+        pb.MapPoint(x=1.0, y=2.0, z=3.0))
+    data = s.SerializeToString()
+    fast = _FastDecoder(data).decode()  # no fallback
+    assert_same(fast, scenario_from_proto(s))
+    assert fast.tracks.object_id.tolist() == [-7, 5, 300, 2**31 - 1]
+    assert fast.sdc_track_index == -3 and fast.signals.lane.tolist() == [2**20]

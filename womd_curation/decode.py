@@ -208,6 +208,11 @@ def _signed(v: int) -> int:
     return v - (1 << 64) if v >= (1 << 63) else v
 
 
+def _int32(v: int) -> int:
+    """An int32 field's varint (negative ones are 10-byte two's complement) as a Python int."""
+    return ((v + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)
+
+
 def _fields(buf: bytes, pos: int, end: int):
     """Yield (field_number, wire_type, value, start, stop) for each field of buf[pos:end].
 
@@ -260,12 +265,15 @@ class _Runs:
 
 
 def _column(blocks: np.ndarray, start: int, dtype: str) -> np.ndarray:
-    size = np.dtype(dtype).itemsize
-    return np.ascontiguousarray(blocks[:, start:start + size]).view(dtype).ravel()
+    """(n,) values of `dtype` at byte `start` of each record: a strided view, no copy."""
+    field = np.dtype({"names": ["v"], "formats": [dtype], "offsets": [start],
+                      "itemsize": blocks.shape[1]})
+    return blocks.view(field)["v"][:, 0]
 
 
 class _FastDecoder:
-    def __init__(self, data: bytes) -> None:
+    def __init__(self, data: bytes, with_map: bool = True) -> None:
+        self.with_map = with_map
         self.buf = data
         self.arr = np.frombuffer(data, np.uint8)
         # Track state runs: (track, first step, count) per run; valid and invalid separately.
@@ -402,17 +410,21 @@ class _FastDecoder:
                 step += n
                 pos = end
                 continue
-            key, pos = _varint(buf, pos)
+            key = buf[pos]  # Track field numbers are < 16: one-byte keys
             if key == 0x08:
-                v, pos = _varint(buf, pos)
-                tid = _signed(v)
+                v = buf[pos + 1]
+                if v < 0x80:
+                    tid, pos = v, pos + 2
+                else:
+                    v, pos = _varint(buf, pos + 1)
+                    tid = _int32(v)
             elif key == 0x10:
-                ttype, pos = _varint(buf, pos)
+                ttype, pos = _varint(buf, pos + 1)
             else:
                 raise _NonCanonical(f"Track key {key}")
         if pos != stop:
             raise _NonCanonical("Track overrun")
-        return int(np.int32(tid)), ttype, step
+        return tid, ttype, step
 
     def _tracks(self, ids, types, num_states, num_timestamps) -> Tracks:
         steps = max(max(num_states, default=0), num_timestamps)
@@ -458,6 +470,9 @@ class _FastDecoder:
         if pos != stop:
             raise _NonCanonical("MapFeature overrun")
         type_code, limit, interp = 0, np.nan, False
+        if not self.with_map:
+            self.features.append((fid, kind, 0, limit, False, 0, [], [], []))
+            return
         entry: list[int] = []
         exits: list[int] = []
         stop_lanes: list[int] = []
@@ -591,6 +606,10 @@ class _FastDecoder:
         A canonical TrafficSignalLaneState is `08 <lane varint, v bytes> 10 <state> 1a 1b
         <MapPoint>`: 32 + v bytes behind `0a <length>`.
         """
+        if not self.with_map:
+            spans, num_steps = [], len(spans)
+        else:
+            num_steps = len(spans)
         runs = {v: _Runs() for v in _SIGNAL_VARINT_SIZES}
         where: list[tuple[int, int, int]] = []  # (varint size, step, count) per run, in order
         for t, (s, e) in enumerate(spans):
@@ -619,10 +638,10 @@ class _FastDecoder:
             return TrafficSignals(step=np.zeros(0, np.int32), lane=np.zeros(0, np.int64),
                                   state=np.zeros(0, np.int8),
                                   stop_point=np.zeros((0, 3), np.float64),
-                                  num_steps=len(spans))
+                                  num_steps=num_steps)
         return TrafficSignals(step=np.concatenate(step), lane=np.concatenate(lane),
                               state=np.concatenate(state), stop_point=np.concatenate(stop),
-                              num_steps=len(spans))
+                              num_steps=num_steps)
 
     def _signal_columns(self, runs: _Runs, v: int):
         layout = ((2, 0x08), (3 + v, 0x10), (5 + v, 0x1A), (6 + v, 0x1B), (7 + v, 0x09),
@@ -658,14 +677,18 @@ def _run_positions(runs: list[tuple[int, int, int]]) -> tuple[np.ndarray, np.nda
 
 
 def decode_scenario(data: bytes, *, path: str = "<bytes>", offset: int | None = None,
-                    record_index: int | None = None) -> Scenario:
+                    record_index: int | None = None, with_map: bool = True) -> Scenario:
     """Decode one serialised Scenario.
 
+    Args:
+        with_map: False skips what curation does not need, about half the work: map
+            features then carry only their ids and kinds (no points or lane attributes) and
+            there are no signal states. Tracks and everything else are decoded in full.
     Raises:
         DecodeError: the bytes are not a Scenario (naming path, record and offset).
     """
     try:
-        return _FastDecoder(data).decode()
+        return _FastDecoder(data, with_map).decode()
     except (_NonCanonical, IndexError, struct.error, UnicodeDecodeError, ValueError):
         pass
     try:

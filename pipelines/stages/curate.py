@@ -71,7 +71,7 @@ def curate_shard(task: ShardTask, config: dict, on_error: str) -> pa.Table:
             continue
         try:
             scenario = decode_scenario(raw.data, path=task.path, offset=raw.offset,
-                                       record_index=raw.index)
+                                       record_index=raw.index, with_map=False)
         except DecodeError as e:
             if on_error != "skip":
                 raise
