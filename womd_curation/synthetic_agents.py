@@ -1,0 +1,412 @@
+"""The other agents of a synthetic scenario and the assembled tracks (local frame).
+
+`make_agents` takes the SDC's plan (`synthetic_sdc`) and the signal timing it needs, places the
+other agents (vehicles driving lanes and queueing at lights and stop signs, parked cars at the
+curb, pedestrians on sidewalks and crosswalks, cyclists, a few other objects), simulates the
+on-road ones together (`synthetic_sim`), and returns per-track arrays with WOMD-like
+validity (tracks appear and disappear; gaps injected into a share of SDC tracks), tracking
+noise, sizes, tracks_to_predict, and the ground truth of the SDC's maneuver.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from womd_curation.synthetic_map import LANE_BIKE, LANE_SURFACE, RoadMap, normals
+from womd_curation.synthetic_sdc import (
+    MPH, FastRng, brake_gap, choose_maneuver, plan_sdc, random_route, vehicle, vehicle_dims,
+)
+from womd_curation.synthetic_sim import (
+    ARROW_CAUTION, ARROW_GO, ARROW_STOP, CAUTION, CURRENT_INDEX, DT, GO, NUM_STEPS, STOP,
+    UNKNOWN, Mover, follow_paths, signal_plan, simulate,
+)
+
+VEHICLE, PEDESTRIAN, CYCLIST, OTHER = 1, 2, 3, 4
+TIMES = np.arange(NUM_STEPS) * DT
+
+
+@dataclass
+class Tracks:
+    """Per-track arrays, (N, 91) unless noted; local frame, before world placement.
+
+    heading is continuous along a track (not wrapped). `lane_signals` maps a junction lane's
+    index to its 91 emitted TrafficSignalLaneState codes.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    height: np.ndarray
+    valid: np.ndarray
+    object_type: np.ndarray  # (N,)
+    sdc_index: int
+    tracks_to_predict: list[tuple[int, int]]
+    objects_of_interest: list[int]  # track indices (written as object ids)
+    lane_signals: dict[int, np.ndarray]
+    truth: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------- other agents
+
+
+def _free(reserved: dict[int, list[tuple[float, float]]], lane: int, lo: float, hi: float) -> bool:
+    return all(hi < a or lo > b for a, b in reserved.get(lane, ()))
+
+
+def spawn_traffic(rng: np.random.Generator, rmap: RoadMap, n_max: int, group0: np.ndarray,
+                  reserved: dict[int, list[tuple[float, float]]], density: float) -> list[Mover]:
+    """Vehicles on the road lanes: queues at red lights and stop signs, platoons elsewhere."""
+    lanes = rmap.lanes
+    road = [ln for ln in lanes if ln.kind == "road" and ln.lane_type == LANE_SURFACE]
+    order = rng.permutation(len(road))
+    out: list[Mover] = []
+    for k in order:
+        lane = road[int(k)]
+        if len(out) >= n_max:
+            break
+        vt_lane = lane.speed_mph * MPH * float(rng.uniform(0.8, 1.05))
+        front = lane.length - float(rng.uniform(0.0, 30.0))  # obstacle / previous rear bumper
+        queue = False
+        if lane.incoming and lane.succ:
+            j = lanes[lane.succ[0]]
+            queue = j.stop_sign or (j.group >= 0 and group0[j.group] != GO)
+        n_queue = int(rng.integers(0, 5)) if queue else 0
+        if queue:
+            front = lane.length
+            if n_queue == 0:  # the first one arriving must be able to stop at the line
+                front -= brake_gap(vt_lane, 2.3, 2.5) + float(rng.uniform(10.0, 40.0))
+        while front > 6.0 and len(out) < n_max:
+            standing = n_queue > 0
+            vt = vt_lane * float(rng.uniform(0.92, 1.0))
+            m = vehicle(rng, random_route(rng, lanes, lane.idx), 0.0, 0.0 if standing else vt, vt)
+            m.s0 = front - m.g0 - m.length / 2 if standing else front - m.length / 2
+            if m.s0 - m.length / 2 < 0.5:
+                break
+            if _free(reserved, lane.idx, m.s0 - m.length / 2 - 4.0, m.s0 + m.length / 2 + 4.0):
+                out.append(m)
+            front = m.s0 - m.length / 2
+            if standing:
+                n_queue -= 1
+                if n_queue == 0:
+                    front -= brake_gap(vt, m.b, m.g0) + float(rng.uniform(10.0, 40.0))
+            else:
+                front -= vt * m.tau + m.g0 + float(rng.exponential(density))
+    return out
+
+
+def spawn_cyclists(rng: np.random.Generator, rmap: RoadMap, n: int,
+                   reserved: dict[int, list[tuple[float, float]]], traffic: list[Mover]) -> list[Mover]:
+    """Cyclists on bike lanes, else at the right edge of curb-side lanes (clear of the cars
+    placed there)."""
+    bike = [ln for ln in rmap.lanes if ln.lane_type == LANE_BIKE]
+    curb = [ln for ln in rmap.lanes if ln.kind == "road" and ln.lane_type == LANE_SURFACE
+            and ln.right is None and ln.idx not in reserved]
+    taken: dict[int, list[float]] = {}
+    for m in traffic:
+        taken.setdefault(m.route[0], []).append(m.s0)
+    out = []
+    for _ in range(n):
+        on_bike = bool(bike) and (rng.random() < 0.8 or not curb)
+        if not on_bike and not curb:
+            break
+        lane = bike[int(rng.integers(len(bike)))] if on_bike else curb[int(rng.integers(len(curb)))]
+        s0 = float(rng.uniform(3.0, max(4.0, lane.length - 20.0)))
+        if any(abs(s0 - t) < 12.0 for t in taken.get(lane.idx, ())):
+            continue
+        taken.setdefault(lane.idx, []).append(s0)
+        vt = float(rng.uniform(3.0, 7.0))
+        route = [lane.idx] + [c for c in lane.succ if rmap.lanes[c].turn == "straight"][:1]
+        out.append(Mover(route, s0, vt * float(rng.uniform(0.8, 1.0)), vt, float(rng.uniform(1.6, 1.9)),
+                         float(rng.uniform(0.6, 0.95)), float(rng.uniform(1.6, 1.85)), CYCLIST,
+                         a_max=0.8, b=2.0, tau=1.0, g0=1.5, a_lat=1.5,
+                         lateral=0.0 if on_bike else rmap.lane_width / 2 - 0.55, role="cyclist",
+                         leader_ok=not on_bike))
+    return out
+
+
+def _strip_frame(strip: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points (k, 2) and unit left normals (k, 2) at arc lengths s along a polyline."""
+    cs = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(strip, axis=0).T))))
+    p = np.column_stack((np.interp(s, cs, strip[:, 0]), np.interp(s, cs, strip[:, 1])))
+    nrm = normals(strip)
+    nn = np.column_stack((np.interp(s, cs, nrm[:, 0]), np.interp(s, cs, nrm[:, 1])))
+    return p, nn / np.hypot(nn[:, 0], nn[:, 1])[:, None]
+
+
+def spawn_parked(rng: np.random.Generator, rmap: RoadMap, n: int,
+                 keep_clear: tuple[int, float, float] | None = None) -> list[dict]:
+    """Parked vehicles on the parking strips (and in driveways): position, heading, dims."""
+    slots = []
+    for k, strip in enumerate(rmap.parking):
+        length = float(np.hypot(*np.diff(strip, axis=0).T).sum())
+        s = 10.0 + float(rng.uniform(0, 4)) + np.cumsum(rng.uniform(5.8, 7.6, int(length / 5.8) + 1))
+        s = s[s < length - 4.0]
+        if keep_clear is not None and keep_clear[0] == k:
+            s = s[(s < keep_clear[1]) | (s > keep_clear[2])]
+        if len(s):
+            p, nn = _strip_frame(strip, s)
+            slots += [(k, p[i], nn[i]) for i in range(len(s))]
+    out = []
+    for k in sorted(int(i) for i in rng.permutation(len(slots))[: max(n, 0)]):
+        _, p, nn = slots[k]
+        ln, wd, ht = vehicle_dims(rng)
+        if ln > 7.0:
+            ln = float(rng.uniform(4.2, 5.2))
+        tan = float(np.arctan2(-nn[0], nn[1]))
+        r = rng.random()
+        mis = rng.normal(0, 0.03) if r < 0.85 else rng.uniform(0.12, 0.45) * rng.choice([-1.0, 1.0])
+        if r > 0.97:
+            mis += np.pi  # parked facing the other way
+        out.append({"pos": p + nn * rng.normal(0.0, 0.15), "heading": tan + mis, "dims": (ln, wd, ht)})
+    for poly in rmap.driveways:  # some cars stand in driveways, across the curb
+        if len(out) < n and rng.random() < 0.25:
+            c = poly.mean(axis=0)
+            d = poly[2] - poly[1]
+            ln, wd, ht = vehicle_dims(rng)
+            out.append({"pos": c + d * 0.3, "heading": float(np.arctan2(d[1], d[0]) + rng.normal(0, 0.1)),
+                        "dims": (min(ln, 5.2), wd, ht)})
+    return out
+
+
+def pedestrians(rng: np.random.Generator, rmap: RoadMap, n: int, crossable: list[int]
+                ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    """Pedestrians on sidewalks (walking or standing) and crossing crosswalks: their paths,
+    arc-length profiles S (n, 91), whether they walk (n,), and the arc length where they are
+    no longer seen (n,)."""
+    sw_len = [float(np.hypot(*np.diff(p, axis=0).T).sum()) for p in rmap.sidewalks]
+    paths, s0, speed, t0, ends = [], np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+    for i in range(n):
+        r = rng.random()
+        if r < 0.2 and crossable:
+            p = rmap.crosswalk_paths[crossable[int(rng.integers(len(crossable)))]]
+            path = p if rng.random() < 0.5 else p[::-1]
+            s0[i], t0[i], speed[i] = rng.uniform(0.0, 1.5), rng.uniform(0.0, 6.0), rng.uniform(1.1, 1.6)
+            ends[i] = float(np.hypot(*(p[1] - p[0]))) + 8.0
+        else:
+            k = int(rng.integers(len(rmap.sidewalks)))
+            sw = rmap.sidewalks[k]
+            path = (sw if rng.random() < 0.5 else sw[::-1]) + rng.normal(0.0, 0.4, size=2)
+            s0[i] = rng.uniform(0.0, sw_len[k])
+            speed[i] = 0.0 if r > 0.75 else rng.uniform(0.8, 1.7)
+            ends[i] = sw_len[k] + 8.0
+        paths.append(path)
+    period, phase = rng.uniform(2.0, 6.0, (n, 1)), rng.uniform(0, 2 * np.pi, (n, 1))
+    v = speed[:, None] * (1 + 0.08 * np.sin(2 * np.pi * TIMES / period + phase)) * (TIMES >= t0[:, None])
+    S = s0[:, None] + np.concatenate((np.zeros((n, 1)), np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * DT, axis=1)),
+                                     axis=1)
+    return paths, S, speed > 0, ends
+
+
+# ---------------------------------------------------------------- assembly
+
+
+def _smooth_noise(rng: np.random.Generator, n: int, sigma: float, k: int = 5) -> np.ndarray:
+    """(n, 91) zero-mean noise of std ~sigma, correlated over ~k steps."""
+    w = rng.normal(0.0, sigma * np.sqrt(k), size=(n, NUM_STEPS + k - 1))
+    c = np.cumsum(np.pad(w, ((0, 0), (1, 0))), axis=1)
+    return (c[:, k:] - c[:, :-k]) / k
+
+
+def _validity(rng: np.random.Generator, n: int) -> np.ndarray:
+    """WOMD-like presence of non-SDC tracks (n, 91): appear late, leave early, short dropouts."""
+    valid = np.ones((n, NUM_STEPS), dtype=bool)
+    r = rng.random(n)
+    first = np.where((r >= 0.38) & (r < 0.58), rng.integers(1, 70, n), 0)
+    last = np.where((r >= 0.58) & (r < 0.86), rng.integers(6, 90, n), NUM_STEPS - 1)
+    both = r >= 0.86
+    first = np.where(both, rng.integers(1, 40, n), first)
+    last = np.where(both, np.minimum(first + rng.integers(6, 60, n), NUM_STEPS - 1), last)
+    steps = np.arange(NUM_STEPS)
+    valid &= (steps >= first[:, None]) & (steps <= last[:, None])
+    for i in np.flatnonzero(rng.random(n) < 0.08):  # tracker dropouts
+        for _ in range(int(rng.integers(1, 3))):
+            a = int(rng.integers(first[i], max(first[i] + 1, last[i])))
+            valid[i, a:a + int(rng.integers(1, 4))] = False
+    return valid
+
+
+def _inject_gaps(rng: np.random.Generator, valid: np.ndarray) -> int:
+    """Validity gaps inside the SDC track (1-4 or 5-20 steps, sometimes over the current
+    step); modifies `valid` (91,) in place and returns the number of gaps injected."""
+    n = 1 if rng.random() < 0.75 else 2
+    for g in range(n):
+        ln = int(rng.integers(1, 5)) if rng.random() < 0.5 else int(rng.integers(5, 21))
+        if g == 0 and rng.random() < 0.3:
+            a = int(rng.integers(max(1, CURRENT_INDEX - ln + 1), CURRENT_INDEX + 1))
+        else:
+            a = int(rng.integers(1, NUM_STEPS - 1 - ln))
+        valid[a:a + ln] = False
+    return n
+
+
+def longest_gap(valid: np.ndarray) -> int:
+    """Longest run of invalid states between the first and the last valid one."""
+    idx = np.flatnonzero(valid)
+    return int(np.diff(idx).max() - 1) if len(idx) > 1 else 0
+
+
+def _lane_signals(rng: np.random.Generator, rmap: RoadMap, gstates: np.ndarray, sdc_lane: int,
+                  drop_all: bool) -> dict[int, np.ndarray]:
+    out: dict[int, np.ndarray] = {}
+    if rmap.control == "all_stop" and rng.random() < 0.15:
+        for ln in rmap.lanes:
+            if ln.kind == "junction":
+                out[ln.idx] = np.full(NUM_STEPS, 7, dtype=np.int64)  # FLASHING_STOP
+        return out
+    if rmap.control != "signal" or drop_all:
+        return out
+    arrows = rng.random() < 0.3
+    to_arrow = np.zeros(7, dtype=np.int64)
+    to_arrow[[GO, CAUTION, STOP]] = [ARROW_GO, ARROW_CAUTION, ARROW_STOP]
+    for ln in rmap.lanes:
+        if ln.kind != "junction" or ln.group < 0:
+            continue
+        codes = gstates[ln.group].copy()
+        if arrows and ln.turn == "left":
+            codes = to_arrow[codes]
+        if ln.idx != sdc_lane and rng.random() < 0.08:
+            codes[:] = UNKNOWN
+        out[ln.idx] = codes
+    return out
+
+
+def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static: float,
+                p_gap: float, density: float) -> Tracks:
+    """The SDC and about `n_tracks - 1` other agents on `rmap` (see module docstring)."""
+    rng = FastRng(rng)
+    maneuver = choose_maneuver(rng, rmap, p_static)
+    plan = plan_sdc(rng, rmap, maneuver)
+    if rmap.control == "signal":
+        g = plan.group if plan.group >= 0 else int(rng.integers(2))
+        gstates = signal_plan(rng, g, plan.need, plan.need_t).states(TIMES)
+    else:
+        gstates = np.zeros((0, NUM_STEPS), dtype=np.int64)
+    n_bg = max(0, n_tracks - 1 - len(plan.designed))
+    n_cyc, n_other = int(rng.binomial(n_bg, 0.03)), int(rng.binomial(n_bg, 0.015))
+    n_move = int(n_bg * rng.uniform(0.28, 0.42))
+    traffic = spawn_traffic(rng, rmap, n_move, gstates[:, 0], plan.reserved, density)
+    cyclists = spawn_cyclists(rng, rmap, n_cyc, plan.reserved, traffic)
+    n_park = min(n_bg - len(traffic) - len(cyclists) - n_other,
+                 int(n_bg * rng.uniform(0.25, 0.4)) + n_move - len(traffic))
+    parked = spawn_parked(rng, rmap, n_park, plan.parked_slot)
+    n_ped = max(0, n_bg - len(traffic) - len(cyclists) - len(parked) - n_other)
+    movers = [plan.mover] + plan.designed + traffic + cyclists
+    sim = simulate(movers, rmap, gstates)
+    n_mov = len(movers)
+
+    # pedestrians: crossing where no SDC path and (at lights) no green runs over the crosswalk
+    sdc_arms = {rmap.lanes[r].arm for r in plan.mover.route} | \
+               {rmap.lanes[r].to_arm for r in plan.mover.route}
+    crossable = []
+    for k, arm in enumerate(rmap.crosswalk_arms):
+        if arm < 0:
+            ok = maneuver == "static"
+        else:
+            ok = arm not in sdc_arms and (rmap.control != "signal" or gstates[arm % 2, 0] != GO)
+        if ok:
+            crossable.append(k)
+    ped_paths, ped_s, ped_moving, ped_end = pedestrians(rng, rmap, n_ped, crossable)
+
+    n = n_mov + len(parked) + n_ped + n_other
+    x, y, hd = np.zeros((n, NUM_STEPS)), np.zeros((n, NUM_STEPS)), np.zeros((n, NUM_STEPS))
+    spd = np.zeros((n, NUM_STEPS))
+    dims = np.zeros((n, 3))
+    otype = np.full(n, VEHICLE, dtype=np.int64)
+    valid = np.ones((n, NUM_STEPS), dtype=bool)
+    x[:n_mov], y[:n_mov], hd[:n_mov], spd[:n_mov] = sim.x, sim.y, sim.heading, sim.v
+    for i, m in enumerate(movers):
+        dims[i] = (m.length, m.width, m.height)
+        otype[i] = m.object_type
+    o = n_mov
+    for k, p in enumerate(parked):
+        x[o + k], y[o + k], hd[o + k] = p["pos"][0], p["pos"][1], p["heading"]
+        dims[o + k] = p["dims"]
+    o += len(parked)
+    if n_ped:
+        px, py, ph = follow_paths(ped_paths, ped_s)
+        x[o:o + n_ped], y[o:o + n_ped] = px, py
+        spd[o:o + n_ped] = np.gradient(ped_s, DT, axis=1)
+        still = ~ped_moving
+        ph[still] = rng.uniform(-np.pi, np.pi, size=(int(still.sum()), 1)) + \
+            np.cumsum(rng.normal(0, 0.02, size=(int(still.sum()), NUM_STEPS)), axis=1)
+        hd[o:o + n_ped] = ph
+        dims[o:o + n_ped] = np.column_stack((rng.uniform(0.5, 1.1, n_ped), rng.uniform(0.5, 1.0, n_ped),
+                                             rng.uniform(1.5, 1.9, n_ped)))
+        otype[o:o + n_ped] = PEDESTRIAN
+        valid[o:o + n_ped] = ped_s <= ped_end[:, None]
+    o += n_ped
+    for k in range(n_other):  # cones, bins, debris by the sidewalks
+        sw = rmap.sidewalks[int(rng.integers(len(rmap.sidewalks)))]
+        pt = sw[int(rng.integers(len(sw)))] + rng.normal(0, 1.0, 2)
+        x[o + k], y[o + k], hd[o + k] = pt[0], pt[1], rng.uniform(-np.pi, np.pi)
+        dims[o + k] = (rng.uniform(0.4, 1.5), rng.uniform(0.4, 1.2), rng.uniform(0.5, 1.3))
+        otype[o + k] = OTHER
+
+    # presence and noise (the SDC, index 0, is exact; designed agents stay fully visible)
+    bg = np.ones(n, dtype=bool)
+    bg[: 1 + len(plan.designed)] = False
+    valid[bg] &= _validity(rng, int(bg.sum()))
+    on_map = sim.s <= sim.map_len[:, None] + 5.0
+    valid[1:n_mov] &= on_map[1:]
+    sdc_valid = valid[0]
+    n_gaps = _inject_gaps(rng, sdc_valid) if rng.random() < p_gap else 0
+    for i in np.flatnonzero(valid.sum(axis=1) < 3):  # every track is seen at least a little
+        if i > 0:
+            valid[i, :] = False
+            c = int(rng.integers(0, NUM_STEPS - 12))
+            valid[i, c:c + 12] = True
+    is_ped = otype == PEDESTRIAN
+    noise = _smooth_noise(rng, 5 * (n - 1), 1.0).reshape(5, n - 1, NUM_STEPS)
+    pos_sigma = np.where(is_ped, 0.04, 0.025)[1:, None]
+    x[1:] += noise[0] * pos_sigma
+    y[1:] += noise[1] * pos_sigma
+    hd[1:] += noise[2] * np.where(is_ped, 0.08, 0.008)[1:, None]
+    vx, vy = spd * np.cos(hd), spd * np.sin(hd)
+    vel_sigma = np.where(spd[1:] > 0.2, 0.06, 0.01)
+    vx[1:] += noise[3] * vel_sigma
+    vy[1:] += noise[4] * vel_sigma
+    if maneuver == "static":  # a standing SDC: localisation jitter of millimetres
+        x[0] += _smooth_noise(rng, 1, 0.004)[0]
+        y[0] += _smooth_noise(rng, 1, 0.004)[0]
+        vx[0], vy[0] = rng.normal(0, 0.002, NUM_STEPS), rng.normal(0, 0.002, NUM_STEPS)
+    size = dims[:, :, None] + np.where(np.arange(n)[:, None, None] == 0, 0.0,
+                                       0.015 * rng.standard_normal((n, 3, 1))
+                                       + 0.01 * rng.standard_normal((n, 3, NUM_STEPS)))
+
+    # tracks_to_predict: mostly moving vehicles valid now and for most of the future
+    fut = valid[:, CURRENT_INDEX + 1:].mean(axis=1)
+    disp = np.hypot(x[:, -1] - x[:, 0], y[:, -1] - y[:, 0])
+    ok = valid[:, CURRENT_INDEX] & (fut >= 0.6) & (otype != OTHER)
+    ok[0] = False
+    moving = np.flatnonzero(ok & (disp > 2.0) & (otype == VEHICLE))
+    others = np.flatnonzero(ok & ~((disp > 2.0) & (otype == VEHICLE)))
+    k = int(min(rng.choice(np.arange(1, 9), p=[.2, .2, .15, .13, .1, .08, .07, .07]),
+                len(moving) + len(others) + 1))
+    chosen: list[int] = []
+    if sdc_valid[CURRENT_INDEX] and rng.random() < 0.25:
+        chosen.append(0)
+    pool = list(rng.permutation(moving)) + list(rng.permutation(others))
+    while len(chosen) < k and pool:
+        take = pool.pop(0 if (rng.random() < 0.85 or len(pool) == 1) else len(pool) - 1)
+        chosen.append(int(take))
+    if not chosen and sdc_valid[CURRENT_INDEX]:
+        chosen.append(0)
+    ttp = [(i, int(rng.choice([0, 1, 2], p=[0.05, 0.7, 0.25]))) for i in chosen]
+    ooi = [i for i in chosen[:2]] if len(chosen) >= 2 and rng.random() < 0.25 else []
+    sdc_conn = next((r for r in plan.mover.route if rmap.lanes[r].kind == "junction"), -1)
+    signals = _lane_signals(rng, rmap, gstates, sdc_conn,
+                            drop_all=maneuver in ("cruise", "left_turn", "right_turn")
+                            and rng.random() < 0.03)
+    truth = dict(plan.truth)
+    truth.update(sdc_maneuver=maneuver, is_static=maneuver == "static", sdc_num_gaps=n_gaps,
+                 sdc_max_gap=longest_gap(sdc_valid),
+                 sdc_valid_at_current=bool(sdc_valid[CURRENT_INDEX]),
+                 has_traffic_lights=bool(signals) and rmap.control == "signal")
+    return Tracks(x, y, hd, vx, vy, size[:, 0], size[:, 1], size[:, 2], valid, otype, 0, ttp, ooi,
+                  signals, truth)
