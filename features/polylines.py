@@ -9,8 +9,8 @@ Rules:
 - Lanes, road lines and road edges are open polylines. Crosswalks, speed bumps and driveways
   are polygons: with 3 or more points their ring is closed (the first point is appended) and
   resampled along the perimeter. A stop sign is its single position (K equal points, no
-  direction). Features without points, and (corrupt data) features with a non-finite point,
-  are skipped.
+  direction). Features without points, and (corrupt data) features with a non-finite point
+  or one beyond +-womd_curation.curation.MAX_ABS_COORDINATE (1e7 m), are skipped.
 - A polyline longer than ``map_polyline_max_length_m`` (> 0) is split into
   ceil(length / max) pieces of equal arc length; every piece is a candidate polyline with the
   attributes of its feature. Real lanes are up to ~130 m long: 10 points over the whole lane
@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from features.schema import MAP_CHANNELS, MAP_KIND_CHANNELS
+from womd_curation.curation import MAX_ABS_COORDINATE
 from womd_curation.scenario import (POLYGON_KINDS, FeatureKind, MapFeatures, SignalState,
                                     TrafficSignals)
 
@@ -177,8 +178,12 @@ class MapPolylines:
         npts = mf.num_points()
         selectable = np.isin(mf.kind, codes) & (npts > 0)
         pts = mf.points
-        if not np.isfinite(pts).all():  # (the contiguous check is fast; z may be the culprit)
-            bad = np.concatenate([[0], np.cumsum(~np.isfinite(pts[:, :2]).all(axis=1))])
+        # Corrupt points (NaN, inf, or finite but beyond any real coordinate) make their
+        # feature unselectable: they would become inf in the float32 store, and a 1e9 m
+        # segment would be cut into ~1e8 pieces.
+        ok = (np.abs(pts[:, :2]) <= MAX_ABS_COORDINATE).all(axis=1)  # False for NaN
+        if not ok.all():
+            bad = np.concatenate([[0], np.cumsum(~ok)])
             selectable &= bad[mf.point_offsets[1:]] == bad[mf.point_offsets[:-1]]
         features = np.flatnonzero(selectable).astype(np.int64)
         n = npts[features]

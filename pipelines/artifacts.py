@@ -497,6 +497,8 @@ class ArtifactStore:
                           if p.is_dir() and _STAGE_RE.match(p.name))
         except FileNotFoundError:
             return []
+        except OSError as e:  # not a directory, no permission: one line, not a traceback
+            raise _storage_error("cannot list the artifact store", e, self.root) from e
 
     def _candidates(self, stage: str) -> list[str]:
         try:
@@ -504,6 +506,23 @@ class ArtifactStore:
                           if _FP_RE.match(p.name) and p.is_dir())
         except FileNotFoundError:
             return []
+        except OSError as e:
+            raise _storage_error(f"cannot list the {stage} artifacts", e,
+                                 self.root / stage) from e
+
+    def tidy(self, stage: str, fp: str) -> None:
+        """Remove what a crash left beside the committed ``stage@fp`` (its staging directory,
+        after a kill between the final rename and the clean-up), unless another process holds
+        its lock. Cheap when there is nothing to remove; never raises."""
+        stage_dir = self.root / stage
+        if not (os.path.lexists(stage_dir / f".{fp}.partial")
+                or any(stage_dir.glob(f".{fp}.trash-*"))):
+            return
+        try:
+            with self.writer(stage, fp, wait=False):
+                pass  # entering removes the leftovers of a committed artifact
+        except ArtifactError as e:
+            log.debug("not tidied: %s", e)
 
     def list_stage(self, stage: str) -> list[Manifest]:
         """Committed artifacts of one stage, oldest first (ties by fingerprint)."""

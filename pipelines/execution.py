@@ -14,6 +14,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import CancelledError
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,8 +53,12 @@ def dask_client(execution: Execution) -> Iterator[Any]:
             yield client
         return
     # One thread per process: the tasks are CPU-bound Python, so processes give parallelism.
+    # Worker logs are silenced below CRITICAL: a failing task's exception is re-raised here
+    # and reported as one line, so the workers' own "Compute Failed" tracebacks are noise.
+    # The scheduler's HTTP server takes any free port (":0"; None would still try 8787 and
+    # warn over four lines whenever another cluster, e.g. a second run, holds it).
     with LocalCluster(n_workers=execution.num_workers(), threads_per_worker=1, processes=True,
-                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
+                      dashboard_address=":0", silence_logs=logging.CRITICAL) as cluster, \
             Client(cluster) as client:
         yield client
 
@@ -101,6 +106,8 @@ def run_tasks(label: str, fn: Callable[..., Any], items: Sequence[Any], keys: Se
     `commit(key, result)` stores a result and returns the number of records it covers (for
     the progress line). Returns the number of tasks run. The first task error stops the run
     (after cancelling the rest) and is raised; results committed before it stay committed.
+    A task whose workers keep dying (Dask retries it on another worker first) or a lost
+    scheduler is a RuntimeError with a one-line message naming the item.
     """
     todo = [(k, it) for k, it in zip(keys, items) if not done(k)]
     if len(todo) < len(items):
@@ -111,16 +118,28 @@ def run_tasks(label: str, fn: Callable[..., Any], items: Sequence[Any], keys: Se
     progress = Progress(label, len(todo), execution.progress)
     try:
         with dask_client(execution) as client:
-            from distributed import as_completed
+            from distributed import KilledWorker, as_completed
 
+            by_key = dict(todo)
             futures = {client.submit(fn, it, key=f"{label}-{k}-{os.getpid()}", pure=False,
                                      **params): k for k, it in todo}
+            key = None
             try:
                 for future in as_completed(futures):
+                    key = futures[future]
                     result = future.result()  # re-raises the task's exception here
-                    progress.update(commit(futures[future], result))
-            except BaseException:
+                    progress.update(commit(key, result))
+            except BaseException as e:
                 client.cancel(list(futures))
+                what = getattr(by_key.get(key), "path", key)
+                if isinstance(e, KilledWorker):
+                    raise RuntimeError(f"{label}: every Dask worker that ran the task of {what} "
+                                       f"died (out of memory or killed); finished shards are "
+                                       f"kept") from None
+                if isinstance(e, CancelledError):
+                    raise RuntimeError(f"{label}: the Dask scheduler cancelled the task of "
+                                       f"{what} (scheduler or connection lost); finished shards "
+                                       f"are kept") from None
                 raise
     finally:
         progress.close()

@@ -159,13 +159,13 @@ def test_a_killed_run_resumes_from_finished_shards(tmp_path, capsys):
                             stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120
-        while not list(art.glob("curate/.*.partial/parts/*")) and time.monotonic() < deadline:
+        while not list(art.glob("curate/.*.partial/parts/[!.]*")) and time.monotonic() < deadline:
             assert proc.poll() is None, "the run finished before it could be killed"
             time.sleep(0.005)
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
-    done = len(list(art.glob("curate/.*.partial/parts/*")))
+    done = len(list(art.glob("curate/.*.partial/parts/[!.]*")))
     assert 1 <= done <= 2
     assert not list(art.glob("curate/*/manifest.json"))  # nothing looks committed
     assert main(["ls", "--artifacts", str(art)]) == 0

@@ -174,10 +174,18 @@ def test_not_a_scenario_is_a_decode_error(data):
         decode_scenario(data, path="f.tfrecord", offset=99, record_index=4)
 
 
-def test_empty_record_is_an_empty_scenario():
-    got = decode_scenario(b"")
-    assert isinstance(got, Scenario) and got.num_tracks == 0 and got.num_map_features == 0
-    assert got.tracks.x.shape == (0, 0)
+def test_empty_record_is_not_a_scenario():
+    # b"" parses as a protobuf with every field at its default, but no WOMD Scenario is
+    # empty: a zero-length record is a writer failure and is reported as corrupt.
+    with pytest.raises(DecodeError, match="empty record"):
+        decode_scenario(b"", path="s.tfrecord", offset=16, record_index=1)
+
+
+def test_a_message_without_scenario_id_is_not_a_scenario():
+    data = pb.Scenario(current_time_index=10, sdc_track_index=0).SerializeToString()
+    assert decode_scenario(pb.Scenario(scenario_id="x").SerializeToString()).scenario_id == "x"
+    with pytest.raises(DecodeError, match="without a scenario_id"):
+        decode_scenario(data)
 
 
 def test_decoding_without_the_map_keeps_tracks_ids_and_kinds(real_record_bytes):

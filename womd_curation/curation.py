@@ -16,6 +16,11 @@ import numpy as np
 from womd_curation.scenario import ObjectType, Scenario
 
 EGO_MODES = ("sdc", "tracks_to_predict")
+# Largest |x|, |y| (m) of a position, and |velocity_x|, |velocity_y| (m/s), that is data
+# rather than corruption. WOMD positions lie within a few km of the scene origin and speeds
+# under 100 m/s; a value beyond this is a corrupt one (a finite 1e39 m position would turn
+# into inf in the float32 sample store once moved into the ego frame).
+MAX_ABS_COORDINATE = 1e7
 
 
 @dataclass(frozen=True)
@@ -34,7 +39,8 @@ class EgoMeasures:
         max_consecutive_invalid: longest run of invalid states between the first and the
             last valid one (the track's absence before it appears or after it leaves is not a
             gap); the whole track length when no state is valid.
-        ego_finite: every valid state has finite x, y, heading and velocity.
+        ego_finite: every valid state has finite x, y, heading and velocity, and
+            |x|, |y|, |velocity_x|, |velocity_y| <= MAX_ABS_COORDINATE.
         ego_num_states_ok: the track has one state per timestamp.
     """
 
@@ -67,10 +73,10 @@ def measure_ego(scenario: Scenario, track_index: int) -> EgoMeasures:
                            True, False)
     valid = t.valid[track_index]
     xy = t.positions()[track_index][valid]
-    finite = bool(np.isfinite(xy).all()
+    finite = bool((np.abs(xy) <= MAX_ABS_COORDINATE).all()  # False for NaN too
                   and np.isfinite(t.heading[track_index][valid]).all()
-                  and np.isfinite(t.velocity_x[track_index][valid]).all()
-                  and np.isfinite(t.velocity_y[track_index][valid]).all())
+                  and (np.abs(t.velocity_x[track_index][valid]) <= MAX_ABS_COORDINATE).all()
+                  and (np.abs(t.velocity_y[track_index][valid]) <= MAX_ABS_COORDINATE).all())
     if not finite:
         displacement = path = float("nan")
     elif len(xy) == 0:
@@ -112,7 +118,8 @@ class EgoPresent:
 
 @dataclass(frozen=True)
 class WellFormed:
-    """The ego track has one state per timestamp and finite values where valid."""
+    """The ego track has one state per timestamp and finite values of a plausible magnitude
+    (see MAX_ABS_COORDINATE) where valid."""
 
     reason: str = "malformed_track"
 

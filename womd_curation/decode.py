@@ -685,14 +685,23 @@ def decode_scenario(data: bytes, *, path: str = "<bytes>", offset: int | None = 
             features then carry only their ids and kinds (no points or lane attributes) and
             there are no signal states. Tracks and everything else are decoded in full.
     Raises:
-        DecodeError: the bytes are not a Scenario (naming path, record and offset).
+        DecodeError: the bytes are not a Scenario (naming path, record and offset): they do
+            not parse, or they are empty or parse to a message without a scenario_id (every
+            WOMD Scenario has one; other protobufs, e.g. WOMD's tf.Example shards, and
+            garbage that happens to parse have none).
     """
+    if not data:
+        raise DecodeError(path, "empty record (0 bytes): not a Scenario", offset, record_index)
     try:
-        return _FastDecoder(data, with_map).decode()
+        scenario = _FastDecoder(data, with_map).decode()
     except (_NonCanonical, IndexError, struct.error, UnicodeDecodeError, ValueError):
-        pass
-    try:
-        msg = pb.Scenario.FromString(data)
-    except _PbDecodeError as e:
-        raise DecodeError(path, f"not a Scenario protobuf ({e})", offset, record_index) from None
-    return scenario_from_proto(msg)
+        try:
+            msg = pb.Scenario.FromString(data)
+        except _PbDecodeError as e:
+            raise DecodeError(path, f"not a Scenario protobuf ({e})", offset,
+                              record_index) from None
+        scenario = scenario_from_proto(msg)
+    if not scenario.scenario_id:
+        raise DecodeError(path, f"not a Scenario: {len(data)} bytes that parse to a message "
+                          f"without a scenario_id", offset, record_index)
+    return scenario

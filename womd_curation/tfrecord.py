@@ -5,19 +5,30 @@ little endian; the mask is TensorFlow's `((crc >> 15) | (crc << 17)) + 0xa282ead
 Both CRCs are checked. GZIP-compressed shards (TFRecordOptions(compression_type="GZIP")) are
 read transparently, detected by their magic bytes; the writer produces byte-identical framing
 to `tf.io.TFRecordWriter`.
+
+Corruption never silently ends a shard. A bad data CRC spoils one record (its length header
+was intact, so reading goes on behind it). A bad header or a truncation leaves the reader
+without the next record's position: when asked to go on (`skip_corrupt`), it resynchronises
+on the next position that holds an intact record (header CRC and data CRC both match; a
+chance match of two CRC32Cs is ~2**-64), so every intact record after a corrupt stretch is
+still read. A truncated or corrupt GZIP stream yields the records of what could be
+decompressed, then the error.
 """
 
 from __future__ import annotations
 
+import functools
 import gzip
 import mmap
 import os
 import struct
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import google_crc32c
+import numpy as np
 
 from womd_curation.errors import ShardError
 
@@ -25,6 +36,7 @@ _HEADER = struct.Struct("<QI")
 _FOOTER = struct.Struct("<I")
 _MASK_DELTA = 0xA282EAD8
 _GZIP_MAGIC = b"\x1f\x8b"
+_GZIP_FEED = 1 << 16  # compressed bytes per decompress call
 
 
 def masked_crc32c(data: bytes | memoryview) -> int:
@@ -47,23 +59,55 @@ class RawRecord:
     error: ShardError | None = None
 
 
-def _open_bytes(path: Path) -> bytes | mmap.mmap:
-    """The uncompressed stream of a shard: mmap for plain files, decompressed for GZIP."""
+def _gunzip(f) -> tuple[bytes, str | None]:
+    """Decompress a (multi-member) GZIP stream: (everything that decompresses, error or None).
+
+    Unlike `gzip.decompress`, a truncated or corrupt stream keeps what came before the damage
+    (to the byte: a failing block is fed again in small pieces from a copy of the decompressor).
+    """
+    out: list[bytes] = []
+    d = None
+    while chunk := f.read(_GZIP_FEED):
+        while chunk:
+            if d is None:
+                chunk = chunk.lstrip(b"\x00")  # zero padding between/after members is legal
+                if not chunk:
+                    break
+                d = zlib.decompressobj(wbits=31)
+            saved = d.copy()
+            try:
+                out.append(d.decompress(chunk))
+            except zlib.error as e:
+                d = saved
+                for i in range(0, len(chunk), 64):
+                    try:
+                        out.append(d.decompress(chunk[i:i + 64]))
+                    except zlib.error:
+                        break
+                return b"".join(out), f"corrupt GZIP stream ({e})"
+            if d.eof:
+                chunk, d = d.unused_data, None
+            else:
+                chunk = b""
+    if d is not None:
+        out.append(d.flush())
+        return b"".join(out), "corrupt GZIP stream (it ends before its end-of-stream marker)"
+    return b"".join(out), None
+
+
+def _open_bytes(path: Path) -> tuple[bytes | mmap.mmap, str | None]:
+    """The uncompressed stream of a shard (mmap for plain files, decompressed for GZIP) and the
+    GZIP error that cut it short, if any."""
     try:
         with open(path, "rb") as f:
             head = f.read(2)
             if head == _GZIP_MAGIC:
                 f.seek(0)
-                try:
-                    return gzip.decompress(f.read())
-                except (OSError, EOFError) as e:  # truncated / corrupt gzip stream
-                    raise ShardError(str(path), f"corrupt GZIP stream: {e}") from None
+                return _gunzip(f)
             size = os.fstat(f.fileno()).st_size
             if size == 0:
-                return b""
-            return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-    except ShardError:
-        raise
+                return b"", None
+            return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ), None
     except OSError as e:
         raise ShardError(str(path), f"cannot read: {e.strerror or e}") from None
 
@@ -74,45 +118,122 @@ def read_records(path: str | os.PathLike, check_crc: bool = True,
 
     Raises:
         ShardError: naming the file, record index and byte offset, for a truncated record,
-            a CRC mismatch or an unreadable file. An empty file yields nothing.
-    With `skip_corrupt`, a record whose data CRC fails is yielded with its `error` and reading
-    goes on (its length header was intact); a bad header or a truncation cannot be stepped
-    over, so it is yielded as the last record, its error saying the rest is unreadable.
-    An unreadable file still raises.
+            a CRC mismatch, a corrupt GZIP stream or an unreadable file. An empty file yields
+            nothing.
+    With `skip_corrupt`, a corrupt record is yielded with its `error` (and `data=b""`) and
+    reading goes on: behind a bad data CRC at once, behind a bad header or a truncation at
+    the next intact record (see the module docstring; the error says how many bytes were
+    skipped). Record indices count the records found, corrupt ones included. An unreadable
+    file still raises.
     """
-    for record in _read_records(path, check_crc):
-        if record.error is None:
-            yield record
-        elif skip_corrupt:
-            yield record
-            if "data CRC" not in record.error.cause:
-                return
-        else:
+    for record in _read_records(path, check_crc, resync=skip_corrupt):
+        if record.error is not None and not skip_corrupt:
             raise record.error
+        yield record
 
 
-def _read_records(path: str | os.PathLike, check_crc: bool) -> Iterator[RawRecord]:
+def _header_at(buf, view: memoryview, pos: int, size: int) -> tuple[int | None, str | None]:
+    """(data length, None) if an intact header starts at pos, else (None, cause)."""
+    if size - pos < _HEADER.size:
+        return None, f"truncated record header ({size - pos} of 12 bytes)"
+    length, length_crc = _HEADER.unpack_from(buf, pos)
+    if masked_crc32c(view[pos:pos + 8]) != length_crc:
+        return None, "length CRC mismatch (corrupt header)"
+    if pos + _HEADER.size + length + _FOOTER.size > size:
+        return None, (f"truncated record: {length} data bytes announced, "
+                      f"{max(0, size - pos - _HEADER.size - _FOOTER.size)} present")
+    return length, None
+
+
+@functools.cache
+def _crc8_tables() -> tuple[int, np.ndarray]:
+    """CRC32C of 8-byte messages as table lookups: CRC is affine over GF(2) for a fixed
+    length, so crc(m) = crc(0^8) ^ T[0][m0] ^ ... ^ T[7][m7] with T[k][b] = crc(b at k) ^
+    crc(0^8). Returns (crc(0^8), T (8, 256) uint32)."""
+    zero = google_crc32c.value(bytes(8))
+    tables = np.zeros((8, 256), np.uint32)
+    for k in range(8):
+        for b in range(256):
+            m = bytearray(8)
+            m[k] = b
+            tables[k, b] = google_crc32c.value(bytes(m)) ^ zero
+    return zero, tables
+
+
+_RESYNC_BLOCK = 1 << 22  # candidate positions examined per numpy pass
+
+
+def _resync(buf, view: memoryview, start: int, size: int) -> int | None:
+    """The first position >= start where an intact record (both CRCs) begins, or None.
+
+    Vectorised: a position is a candidate when its length bytes 4..7 are zero (a record under
+    4 GiB) and the masked CRC32C of its 8 length bytes, computed for all candidates at once
+    with :func:`_crc8_tables`, equals the next 4 bytes; only those few get their data CRC
+    checked. At most a few seconds per 100 MB of corrupt bytes, whatever they hold.
+    """
+    zero, tables = _crc8_tables()
+    arr = np.frombuffer(buf, np.uint8)
+    last = size - _HEADER.size - _FOOTER.size  # the last position a record can start at
+    for lo in range(start, last + 1, _RESYNC_BLOCK):
+        n = min(_RESYNC_BLOCK, last + 1 - lo)
+        w = arr[lo:lo + n + _HEADER.size - 1]
+        high = w[4:4 + n] | w[5:5 + n] | w[6:6 + n] | w[7:7 + n]
+        rest = (w[0:n] | w[1:1 + n] | w[2:2 + n] | w[3:3 + n] | w[8:8 + n] | w[9:9 + n]
+                | w[10:10 + n] | w[11:11 + n])
+        # (12 zero bytes are never a header: crc(0^8) is not 0; this skips zero-filled runs)
+        idx = np.flatnonzero((high == 0) & (rest != 0))
+        if not idx.size:
+            continue
+        crc = np.full(idx.size, zero, np.uint32)
+        for k in range(4):  # bytes 4..7 are zero: their table entries are 0
+            crc ^= tables[k][w[idx + k]]
+        masked = ((crc >> np.uint32(15)) | (crc << np.uint32(17))) + np.uint32(_MASK_DELTA)
+        stored = (w[idx + 8].astype(np.uint32) | (w[idx + 9].astype(np.uint32) << 8)
+                  | (w[idx + 10].astype(np.uint32) << 16) | (w[idx + 11].astype(np.uint32) << 24))
+        for cand in (idx[masked == stored] + lo).tolist():
+            length, _ = _header_at(buf, view, cand, size)
+            if length is None:
+                continue
+            start_data = cand + _HEADER.size
+            (data_crc,) = _FOOTER.unpack_from(buf, start_data + length)
+            if masked_crc32c(view[start_data:start_data + length]) == data_crc:
+                return cand
+    return None
+
+
+def _read_records(path: str | os.PathLike, check_crc: bool, resync: bool) -> Iterator[RawRecord]:
     path = Path(path)
-    buf = _open_bytes(path)
+    buf, gzip_error = _open_bytes(path)
     view = memoryview(buf)
     size = len(buf)
     pos = 0
     index = 0
     try:
         while pos < size:
-            if size - pos < _HEADER.size:
-                yield _bad(path, f"truncated record header ({size - pos} of 12 bytes)", pos, index)
-                return
-            length, length_crc = _HEADER.unpack_from(buf, pos)
-            if check_crc and masked_crc32c(view[pos:pos + 8]) != length_crc:
-                yield _bad(path, "length CRC mismatch (corrupt header)", pos, index)
-                return
+            if check_crc:
+                length, cause = _header_at(buf, view, pos, size)
+            elif size - pos < _HEADER.size:
+                length, cause = None, f"truncated record header ({size - pos} of 12 bytes)"
+            else:
+                (length,) = struct.unpack_from("<Q", buf, pos)
+                cause = (None if pos + _HEADER.size + length + _FOOTER.size <= size else
+                         f"truncated record: {length} data bytes announced")
+            if cause is not None:
+                nxt = _resync(buf, view, pos + 1, size) if resync and check_crc else None
+                if nxt is not None:
+                    cause += f"; {nxt - pos} bytes skipped to the next intact record at byte {nxt}"
+                elif gzip_error is not None and "truncated" in cause:  # cut short by it
+                    cause = f"{gzip_error} after {size} uncompressed bytes: {cause}"
+                    gzip_error = None
+                elif resync and check_crc and "truncated" not in cause:
+                    cause += f"; no intact record in the {size - pos} bytes to the end of the file"
+                yield _bad(path, cause, pos, index)
+                if nxt is None:
+                    return
+                pos, index = nxt, index + 1
+                continue
             start = pos + _HEADER.size
             end = start + length
-            if end + _FOOTER.size > size:
-                yield _bad(path, f"truncated record: {length} data bytes announced, "
-                           f"{max(0, size - start - _FOOTER.size)} present", pos, index)
-                return
             data = bytes(view[start:end])
             (data_crc,) = _FOOTER.unpack_from(buf, end)
             if check_crc and masked_crc32c(data) != data_crc:
@@ -121,6 +242,8 @@ def _read_records(path: str | os.PathLike, check_crc: bool) -> Iterator[RawRecor
                 yield RawRecord(index, pos, data)
             pos = end + _FOOTER.size
             index += 1
+        if gzip_error is not None:
+            yield _bad(path, f"{gzip_error} after {size} uncompressed bytes", size, index)
     finally:
         view.release()
         if isinstance(buf, mmap.mmap):

@@ -67,6 +67,7 @@ def build_artifact(ctx: RunContext, stage: str, schema_version: int, config: dic
     """
     fp = fingerprint(stage, schema_version, config, inputs)
     if not ctx.force and ctx.store.exists(stage, fp):
+        ctx.store.tidy(stage, fp)
         return ctx.store.load_manifest(stage, fp), True
     t0 = time.monotonic()
     with ctx.store.writer(stage, fp, force=ctx.force) as writer:

@@ -17,11 +17,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipelines.artifacts import ArtifactWriter, Manifest
+from pipelines.config import ConfigError
 from pipelines.execution import run_tasks
 from pipelines.stages.base import RunContext, StageError, build_artifact
 from womd_curation.curation import CurationConfig, curate_scenario
 from womd_curation.decode import decode_scenario
-from womd_curation.errors import DecodeError, WomdError
+from womd_curation.errors import DecodeError, ShardError, WomdError
 from womd_curation.sources import WOMD_SPLITS, find_split_shards
 from womd_curation.tfrecord import read_records
 
@@ -67,7 +68,7 @@ def curate_shard(task: ShardTask, config: dict, on_error: str) -> pa.Table:
         where = {"split": task.split, "shard": task.shard, "record_index": raw.index,
                  "byte_offset": raw.offset}
         if raw.error is not None:
-            rows.append(where | _corrupt(raw.error.cause, raw.error.cause.startswith("data")))
+            rows.append(where | _corrupt(raw.error.cause))
             continue
         try:
             scenario = decode_scenario(raw.data, path=task.path, offset=raw.offset,
@@ -75,15 +76,14 @@ def curate_shard(task: ShardTask, config: dict, on_error: str) -> pa.Table:
         except DecodeError as e:
             if on_error != "skip":
                 raise
-            rows.append(where | _corrupt(e.cause, True))
+            rows.append(where | _corrupt(e.cause))
             continue
         rows.extend(where | row for row in curate_scenario(scenario, cfg))
     return pa.Table.from_pylist(rows, schema=SCHEMA)
 
 
-def _corrupt(cause: str, resumable: bool) -> dict:
-    tail = "" if resumable else " (the rest of the shard cannot be read)"
-    return {"kept": False, "reject_reason": f"corrupt: {cause}{tail}"}
+def _corrupt(cause: str) -> dict:
+    return {"kept": False, "reject_reason": f"corrupt: {cause}"}
 
 
 def _split_order(split: str) -> tuple[int, str]:
@@ -124,14 +124,19 @@ def _counts(table: pa.Table) -> dict:
             "rejected_by_reason": by_reason, "kept_by_split": dict(sorted(splits.items()))}
 
 
+def check_config(config: dict) -> CurationConfig:
+    """The [curate] section as a CurationConfig; ConfigError (exit 2) naming the key."""
+    try:
+        return CurationConfig(**config)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"curate: {e}") from None
+
+
 def run(ctx: RunContext) -> tuple[Manifest, bool]:
     if not ctx.input:
         raise StageError("curate needs --input PATH (a shard, a folder of shards or a glob)")
     config = ctx.section(STAGE)
-    try:
-        CurationConfig(**config)
-    except ValueError as e:
-        raise StageError(str(e)) from None
+    check_config(config)
     root, tasks = plan_tasks(ctx.input, ctx.split)
     shards = ctx.store.describe_inputs([t.path for t in tasks], base=root)
     by_path = {s["path"]: s for s in shards}
@@ -146,11 +151,34 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
         run_tasks(STAGE, curate_shard, tasks, keys, writer.has_partial, commit, ctx.execution,
                   config=config, on_error=ctx.on_error)
         table = pa.concat_tables([read_ipc(writer.read_partial_bytes(k)) for k in keys])
+        _fail_on_corrupt(ctx, table, tasks)  # partials resumed from a --on-error skip run
         pq.write_table(table, writer.out_dir / REPORT_FILE, compression="zstd")
         return _counts(table)
 
-    return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build,
-                          extra={"input_root": str(root.resolve()), "on_error": ctx.on_error})
+    manifest, hit = build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build,
+                                   extra={"input_root": str(root.resolve()),
+                                          "on_error": ctx.on_error})
+    if hit and manifest.counts.get("corrupt"):  # built by a --on-error skip run
+        _fail_on_corrupt(ctx, pq.read_table(ctx.store.path(STAGE, manifest.fingerprint)
+                                            / REPORT_FILE), tasks)
+    return manifest, hit
 
 
-__all__ = ["REPORT_FILE", "SCHEMA", "STAGE", "ShardTask", "WomdError", "curate_shard", "run"]
+def _fail_on_corrupt(ctx: RunContext, table: pa.Table, tasks: list[ShardTask]) -> None:
+    """With --on-error fail, a corrupt row (from partials or an artifact made with skip) is the
+    error a fresh run would have stopped at: the first one, in report order."""
+    if ctx.on_error != "fail":
+        return
+    reasons = table.column("reject_reason").to_pylist()
+    first = next((i for i, r in enumerate(reasons) if r and r.startswith("corrupt: ")), None)
+    if first is None:
+        return
+    row = table.slice(first, 1).to_pylist()[0]
+    path = next(t.path for t in tasks if (t.split, t.shard) == (row["split"], row["shard"]))
+    raise ShardError(path, f"{reasons[first].removeprefix('corrupt: ')} (recorded by an "
+                     f"earlier --on-error skip run, which that option accepts)",
+                     row["byte_offset"], row["record_index"])
+
+
+__all__ = ["REPORT_FILE", "SCHEMA", "STAGE", "ShardTask", "WomdError", "check_config",
+           "curate_shard", "run"]

@@ -30,6 +30,7 @@ from features.schema import SCHEMA_VERSION as SAMPLE_SCHEMA_VERSION
 from features.schema import sample_arrays
 from features.summary import sample_summary
 from pipelines.artifacts import ArtifactWriter, Manifest
+from pipelines.config import ConfigError
 from pipelines.execution import run_tasks
 from pipelines.stages import curate
 from pipelines.stages.curate import ipc_bytes, read_ipc
@@ -64,18 +65,27 @@ def features_shard(task: FeatureTask, config: dict) -> tuple[dict[str, np.ndarra
     for record, ego in zip(task.records, task.egos):
         wanted.setdefault(record, []).append(ego)
     samples, rows = [], []
-    for raw in read_records(task.path):
+    # Corrupt records the curation report accounts for (--on-error skip) are stepped over
+    # exactly as curation stepped over them, so record indices agree.
+    for raw in read_records(task.path, skip_corrupt=True):
         if raw.index not in wanted:
             continue
+        if raw.error is not None:
+            raise StageError(f"{raw.error} (a kept record of the curation report: was the "
+                             f"shard changed after curation?)")
         scenario = decode_scenario(raw.data, path=task.path, offset=raw.offset,
                                    record_index=raw.index)
-        scene = prepare_scene(scenario, cfg)
+        where = f"{task.path} record {raw.index} at byte {raw.offset}"
+        try:
+            scene = prepare_scene(scenario, cfg)
+        except ValueError as e:
+            raise StageError(f"{where}: {e}") from None
         for ego in wanted[raw.index]:
             try:
                 sample = extract_sample(scenario, ego, cfg, scene)
             except ValueError as e:
-                raise StageError(f"{task.path} record {raw.index} at byte {raw.offset}: "
-                                 f"ego track {ego}: {e}") from None
+                raise StageError(f"{where}: ego track {ego}: {e}") from None
+            _check_finite(sample, f"{where}: ego track {ego}")
             samples.append(sample)
             rows.append({"scenario_id": scenario.scenario_id, "shard": task.shard,
                          "record_index": raw.index, "byte_offset": raw.offset,
@@ -90,6 +100,14 @@ def features_shard(task: FeatureTask, config: dict) -> tuple[dict[str, np.ndarra
     arrays = {s.name: (np.stack([x[s.name] for x in samples]) if samples
                        else np.zeros((0, *s.shape), s.dtype)) for s in specs}
     return arrays, rows
+
+
+def _check_finite(sample: dict[str, np.ndarray], where: str) -> None:
+    """The sample store never holds NaN or inf: a sample with one is an error, not data."""
+    for name, a in sample.items():
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise StageError(f"{where}: non-finite values in {name!r} (corrupt input that "
+                             f"curation did not reject)")
 
 
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
@@ -155,13 +173,18 @@ def _write_store(writer: ArtifactWriter, tasks: list[FeatureTask], keys: list[st
                              "sample_index": pl.Int64})
 
 
-def run(ctx: RunContext) -> tuple[Manifest, bool]:
-    upstream = ctx.upstream_manifest(curate.STAGE)
-    config = ctx.section(STAGE)
+def check_config(config: dict) -> FeatureConfig:
+    """The [features] section as a FeatureConfig; ConfigError (exit 2) naming the key."""
     try:
-        cfg = FeatureConfig.from_mapping(config)
+        return FeatureConfig.from_mapping(config)
     except (TypeError, ValueError) as e:
-        raise StageError(f"features: {e}") from None
+        raise ConfigError(f"features.{e}") from None
+
+
+def run(ctx: RunContext) -> tuple[Manifest, bool]:
+    config = ctx.section(STAGE)
+    cfg = check_config(config)  # before anything else: a bad value is the first thing said
+    upstream = ctx.upstream_manifest(curate.STAGE)
     input_root = Path(upstream.extra["input_root"])
     report = pl.read_parquet(ctx.store.path(curate.STAGE, upstream.fingerprint)
                              / curate.REPORT_FILE)
@@ -200,4 +223,5 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
 
 
-__all__ = ["FeatureTask", "INDEX_FILE", "STAGE", "STORE", "features_shard", "run"]
+__all__ = ["FeatureTask", "INDEX_FILE", "STAGE", "STORE", "check_config", "features_shard",
+           "run"]

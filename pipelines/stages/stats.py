@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pipelines.artifacts import ArtifactWriter, Manifest
 from pipelines.stages import samples
-from pipelines.stages.base import RunContext, build_artifact
+from pipelines.stages.base import RunContext, StageError, build_artifact
 from latent.isotropic import IsotropicConfig, fit_isotropic
 
 STAGE = "stats"
@@ -25,7 +25,11 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
 
     def build(writer: ArtifactWriter) -> dict:
         group = samples.fit_split(ctx.store, features, config["fit_split"])
-        stats = fit_isotropic(samples.iter_futures(group), isotropic_config(config))
+        try:
+            stats = fit_isotropic(samples.iter_futures(group), isotropic_config(config))
+        except ValueError as e:
+            raise StageError(f"stats: cannot fit on {features.ref}/{config['fit_split']}: "
+                             f"{e}") from None
         stats.save_json(writer.out_dir / STATS_FILE)
         return {"min_m": stats.min, "max_m": stats.max, "n_samples": stats.n_samples,
                 "n_waypoints": stats.n_waypoints, "method": stats.method}
