@@ -25,7 +25,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="STAGE.KEY=VALUE",
                    help="override one config value (repeatable)")
     p.add_argument("--artifacts", help="artifact store root (default: run.artifacts_root)")
-    p.add_argument("--workers", type=int, help="Dask LocalCluster workers (default: run.workers; 0 = cores)")
+    p.add_argument("--workers", type=_non_negative,
+                   help="Dask LocalCluster workers (default: run.workers; 0 = cores)")
     p.add_argument("--scheduler", help="address of an existing Dask scheduler, tcp://HOST:PORT")
     p.add_argument("--on-error", choices=("fail", "skip"), help="corrupt input records: stop, or record and go on")
     p.add_argument("--from", dest="upstream", action="append", default=[], metavar="STAGE@FINGERPRINT",
@@ -34,16 +35,30 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="log lines instead of a progress bar")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with usage errors as one line and exit code 2 (like config errors)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _non_negative(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0 (0 = one per core), got {value}")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pipelines", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="pipelines", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     run = sub.add_parser("run", help="run a stage (or `all`)")
     run.add_argument("stage", choices=[*STAGES, "all"])
     _add_run_options(run)
     demo = sub.add_parser("demo", help="synthetic shards -> every stage, with a summary")
     demo.add_argument("--out", default="demo_out", help="folder for shards, artifacts and figures")
     demo.add_argument("--scenarios", type=int, default=256, help="training scenarios (validation: a quarter)")
-    demo.add_argument("--workers", type=int, default=2)
+    demo.add_argument("--workers", type=_non_negative, default=2)
     synth = sub.add_parser("synth", help="write synthetic WOMD-format shards")
     synth.add_argument("--out", required=True)
     synth.add_argument("--scenarios", type=int, default=64)
@@ -95,6 +110,10 @@ def _context(args: argparse.Namespace) -> RunContext:
 def cmd_run(args: argparse.Namespace) -> int:
     ctx = _context(args)
     stages = list(STAGES) if args.stage == "all" else [args.stage]
+    for name in stages:  # every bad value is reported before any stage runs
+        check = getattr(STAGES[name], "check_config", None)
+        if check is not None:
+            check(ctx.section(name))
     for name in stages:
         manifest, hit = STAGES[name].run(ctx)
         verdict = "cache hit, skipped" if hit else f"built in {manifest.wall_time_s:.1f} s"

@@ -94,12 +94,21 @@ def test_unknown_stage_on_the_command_line_is_exit_2(tmp_path):
     assert "invalid choice: 'bogus'" in r.err.strip().splitlines()[-1]
 
 
-@pytest.mark.xfail(strict=True, reason="pipelines/cli.py uses argparse's default error "
-                                       "(usage lines + message); it needs a parser.error "
-                                       "override that prints one line")
 def test_unknown_stage_on_the_command_line_is_one_line(tmp_path):
     r = cli("run", "bogus", "--artifacts", tmp_path)
     assert r.rc == 2 and len(r.err.strip().splitlines()) == 1
+    assert "invalid choice: 'bogus'" in r.err
+
+
+def test_negative_workers_is_a_usage_error(tmp_path):
+    r = cli("run", "curate", "--input", tmp_path, "--workers", "-1", "--artifacts", tmp_path)
+    assert r.rc == 2 and len(r.err.strip().splitlines()) == 1 and "--workers" in r.err
+
+
+def test_run_all_reports_a_bad_features_value_before_curating(tmp_path):
+    r = cli("run", "all", "--input", tmp_path / "none", "--artifacts", tmp_path,
+            "--set", "features.goal_route_offsets_s=[0.15]")
+    assert r.rc == 2 and "features.goal_route_offsets_s" in r.err
 
 
 # ---------------------------------------------------------------------------------------------
@@ -254,3 +263,15 @@ def test_verify_ignores_staging_left_by_a_crash(copy):
     r = cli("verify", "--artifacts", art)
     assert r.rc == 0 and r.out.strip() == f"{ref}: ok"
     assert os.listdir(art / "curate")  # (still there: verify only reads)
+
+
+def test_features_refuses_a_report_curated_without_the_current_step_filter(tmp_path):
+    from womd_curation.synthetic import SyntheticConfig, generate_shards
+
+    generate_shards(tmp_path / "in", SyntheticConfig(num_scenarios=4, num_shards=1, seed=5))
+    art = tmp_path / "art"
+    assert run_stage("curate", art, "--input", tmp_path / "in", "--workers", "1",
+                     "--set", "curate.require_valid_at_current=false").rc == 0
+    r = run_stage("features", art, "--workers", "1")
+    assert r.rc == 1 and "require_valid_at_current=false" in r.err
+    assert len(r.err.strip().splitlines()) == 1

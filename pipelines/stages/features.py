@@ -185,6 +185,11 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     config = ctx.section(STAGE)
     cfg = check_config(config)  # before anything else: a bad value is the first thing said
     upstream = ctx.upstream_manifest(curate.STAGE)
+    if not upstream.config.get("require_valid_at_current", True):
+        # The ego frame is defined by the ego's state at the current step.
+        raise StageError(f"features needs egos valid at the current step, but {upstream.ref} "
+                         f"was curated with curate.require_valid_at_current=false; curate "
+                         f"with it true (or pass --from curate@FINGERPRINT)")
     input_root = Path(upstream.extra["input_root"])
     report = pl.read_parquet(ctx.store.path(curate.STAGE, upstream.fingerprint)
                              / curate.REPORT_FILE)
