@@ -4,9 +4,10 @@ and driver memory against the number of shards.
     python benchmarks/bench_stages.py [--scenarios-per-shard 50] [--shards 4] [--repeats 3]
 
 Per-core numbers run the stage's shard task in this process (read + CRC + decode + filters,
-and for features also extraction), so they exclude Dask start-up; the scaling rows run the
-whole stage (`pipelines run ...`) on a LocalCluster of 1 and 2 workers, start-up included,
-and report the median wall time of `--repeats` runs. Memory: the driver's peak RSS for the
+and for features also extraction), so they exclude Dask; the scaling rows run the whole
+stage (`pipelines run ... --scheduler`) on an already started LocalCluster of 1 and 2 workers
+(the cluster start, ~2-3 s, is paid once per `pipelines run` with the default cluster and is
+left out) and report the median wall time of `--repeats` runs. Memory: the driver's peak RSS for the
 features stage on N and 4N shards (a streamed stage does not grow with N).
 """
 
@@ -67,18 +68,25 @@ def _pipelines(*args: str) -> float:
 
 
 def scaling(shards_root: Path, work: Path, repeats: int) -> dict:
+    """Median wall time of each stage on an already running LocalCluster of 1 and 2 workers
+    (`--scheduler`), so that the cluster's start-up (~2-3 s, paid once per run) is left out."""
+    from distributed import LocalCluster
+
     out = {}
-    for stage in ("curate", "features"):
-        for workers in (1, 2):
-            times = []
-            for r in range(repeats):
-                art = work / f"art-{workers}-{r}"
-                if stage == "features":
-                    _pipelines("run", "curate", "--input", str(shards_root), "--artifacts",
-                               str(art), "--workers", "2")
-                times.append(_pipelines("run", stage, "--input", str(shards_root),
-                                        "--artifacts", str(art), "--workers", str(workers)))
-            out[stage, workers] = statistics.median(times)
+    for workers in (1, 2):
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                          dashboard_address=":0") as cluster:
+            address = cluster.scheduler_address
+            for stage in ("curate", "features"):
+                times = []
+                for r in range(repeats):
+                    art = work / f"art-{workers}-{r}"
+                    if stage == "features":
+                        _pipelines("run", "curate", "--input", str(shards_root), "--artifacts",
+                                   str(art), "--scheduler", address)
+                    times.append(_pipelines("run", stage, "--input", str(shards_root),
+                                            "--artifacts", str(art), "--scheduler", address))
+                out[stage, workers] = statistics.median(times)
     manifest = next((work / "art-2-0" / "features").glob("*/manifest.json"))
     out["features_counts"] = json.loads(manifest.read_text())["counts"]
     return out
@@ -107,8 +115,8 @@ def driver_rss_mb(shards_root: Path, art: Path) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenarios-per-shard", type=int, default=50)
-    ap.add_argument("--shards", type=int, default=4)
+    ap.add_argument("--scenarios-per-shard", type=int, default=100)
+    ap.add_argument("--shards", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -129,7 +137,7 @@ def main() -> None:
         both = 1 / (1 / core["curate_per_core"] + 1 / core["features_per_core"])
         print(f"{'curate + features, per kept scenario':<44} {both:>12.0f}")
         sc = scaling(shards.parent, work, args.repeats)
-        print(f"\n{'whole stage on a LocalCluster':<30} {'1 worker s':>11} {'2 workers s':>12} "
+        print(f"\n{'whole stage, running cluster':<30} {'1 worker s':>11} {'2 workers s':>12} "
               f"{'speed-up':>9}")
         for stage in ("curate", "features"):
             one, two = sc[stage, 1], sc[stage, 2]

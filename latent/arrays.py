@@ -84,3 +84,10 @@ def as_chunks(data: Iterable[Chunk] | tuple[np.ndarray, np.ndarray | None] | np.
     if isinstance(data, tuple) and len(data) == 2 and isinstance(data[0], np.ndarray):
         return [data]
     return data
+
+
+def readonly_float64(a: np.ndarray) -> np.ndarray:
+    """A float64 copy that cannot be written to (for the fields of frozen fitted parameters)."""
+    a = np.array(a, dtype=np.float64, copy=True)
+    a.flags.writeable = False
+    return a

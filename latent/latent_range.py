@@ -13,13 +13,9 @@ from typing import Any
 
 import numpy as np
 
+from latent.arrays import readonly_float64 as _readonly
+
 SCHEMA = "latent.latent_range/1"
-
-
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, dtype=np.float64, copy=True)
-    a.flags.writeable = False
-    return a
 
 
 @dataclass(frozen=True, eq=False)  # holds arrays: identity equality

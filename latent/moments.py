@@ -18,13 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from latent.arrays import readonly_float64 as _readonly
 from latent.npz import load_npz, save_npz
-
-
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, dtype=np.float64, copy=True)
-    a.flags.writeable = False
-    return a
 
 
 @dataclass(frozen=True, eq=False)  # holds arrays: identity equality

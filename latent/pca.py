@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from latent.arrays import readonly_float64 as _readonly
 from latent.moments import Moments
 from latent.npz import load_npz, save_npz
 
@@ -44,12 +45,6 @@ class PCAConfig:
     def __post_init__(self) -> None:
         if self.n_components < 1:
             raise ValueError("n_components must be >= 1")
-
-
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, dtype=np.float64, copy=True)
-    a.flags.writeable = False
-    return a
 
 
 def flip_signs(components: np.ndarray) -> np.ndarray:

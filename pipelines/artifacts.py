@@ -31,6 +31,7 @@ import shutil
 import time
 import uuid
 from collections.abc import Callable, Iterable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import metadata
@@ -148,21 +149,34 @@ def describe_files(paths: Iterable[str | os.PathLike[str]], *,
             cache = {}
     changed = False
     records = []
+    paths = [Path(p) for p in paths]
+    stats = {}
     for p in paths:
-        p = Path(p)
         try:
             st = p.stat()
-            key = str(p.resolve())
-            stamp = [st.st_size, st.st_mtime_ns, st.st_ino]
-            hit = cache.get(key)
-            if isinstance(hit, list) and len(hit) == 4 and hit[:3] == stamp:
-                digest = hit[3]
-            else:
-                digest = sha256_file(p)
-                cache[key] = [*stamp, digest]
-                changed = True
         except OSError as e:
             raise ArtifactError(f"cannot read input {p}: {e.strerror or e}") from e
+        key = str(p.resolve())
+        stamp = [st.st_size, st.st_mtime_ns, st.st_ino]
+        hit = cache.get(key)
+        stats[p] = (st, key, stamp, hit[3] if isinstance(hit, list) and len(hit) == 4
+                    and hit[:3] == stamp else None)
+    missing = [p for p in paths if stats[p][3] is None]
+    if missing:
+        # hashlib releases the GIL on large buffers: threads hash several shards at once.
+        with ThreadPoolExecutor(max_workers=min(len(missing), os.cpu_count() or 1)) as pool:
+            futures = {p: pool.submit(sha256_file, p) for p in missing}
+            for p, future in futures.items():
+                try:
+                    digest = future.result()
+                except OSError as e:
+                    raise ArtifactError(f"cannot read input {p}: {e.strerror or e}") from e
+                st, key, stamp, _ = stats[p]
+                cache[key] = [*stamp, digest]
+                stats[p] = (st, key, stamp, digest)
+                changed = True
+    for p in paths:
+        st, _, _, digest = stats[p]
         if base is not None:
             try:
                 rel = Path(os.path.abspath(p)).relative_to(os.path.abspath(base)).as_posix()

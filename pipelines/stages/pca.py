@@ -8,7 +8,6 @@ import polars as pl
 from latent.analysis import DEFAULT_KS, format_table, records_to_columns, \
     reconstruction_table_from_chunks
 from latent.codec import TrajectoryCodec
-from latent.figures import plot_latent_anatomy, plot_reconstruction
 from latent.fit import fit_latent_range, fit_pca_stream
 from latent.isotropic import IsotropicStats
 from latent.pca import PCAConfig
@@ -32,6 +31,8 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     fit_split = stats_manifest.config["fit_split"]
 
     def build(writer: ArtifactWriter) -> dict:
+        from latent.figures import plot_latent_anatomy, plot_reconstruction  # matplotlib: slow
+
         iso = IsotropicStats.load_json(ctx.store.path(stats.STAGE, stats_manifest.fingerprint)
                                        / stats.STATS_FILE)
         group = samples.fit_split(ctx.store, features, fit_split)
