@@ -47,7 +47,8 @@ def _summary(ctx: RunContext, manifests: dict, figures: list[Path]) -> list[str]
     errors = ", ".join(f"{k.removesuffix('_mean_error_m')} {v:.3f} m" for k, v in p.items()
                        if k.endswith("_mean_error_m"))
     lines.append(f"pca       {p['n_components']} components keep "
-                 f"{p['variance_kept']:.6f} of the variance ({p['fit_samples']} complete "
+                 f"{100 * p['variance_kept']:.5f}% of the variance (unexplained "
+                 f"{1 - p['variance_kept']:.1e}; {p['fit_samples']} complete "
                  f"training futures); mean reconstruction error {errors}")
     z = manifests["latents"].counts
     lines.append("latents   " + ", ".join(f"{s} {v['samples']}" for s, v in z.items()))
