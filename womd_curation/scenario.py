@@ -98,7 +98,8 @@ class Tracks:
     def wrapped_heading(self) -> np.ndarray:
         """(T, S) float64 heading wrapped to [-pi, pi)."""
         h = self.heading.astype(np.float64)
-        return (h + np.pi) % (2.0 * np.pi) - np.pi
+        with np.errstate(invalid="ignore"):  # NaN / inf in corrupt data stay NaN, silently
+            return (h + np.pi) % (2.0 * np.pi) - np.pi
 
     def positions(self) -> np.ndarray:
         """(T, S, 2) float64 x, y."""

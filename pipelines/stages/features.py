@@ -122,14 +122,14 @@ def _load_npz(data: bytes) -> dict[str, np.ndarray]:
 
 
 def plan_tasks(report: pl.DataFrame, input_root: Path) -> list[FeatureTask]:
-    kept = report.filter(pl.col("kept"))
-    tasks = []
-    for split, shard in report.select("split", "shard").unique(maintain_order=True).iter_rows():
-        rows = kept.filter((pl.col("split") == split) & (pl.col("shard") == shard))
-        tasks.append(FeatureTask(split, shard, str(input_root / shard),
-                                 tuple(rows["record_index"].to_list()),
-                                 tuple(rows["ego_track_index"].to_list())))
-    return tasks
+    """One task per shard of the report (in report order), with its kept (record, ego) pairs."""
+    kept = (report.filter(pl.col("kept")).group_by("split", "shard", maintain_order=True)
+            .agg("record_index", "ego_track_index"))
+    pairs = {(split, shard): (records, egos) for split, shard, records, egos in kept.iter_rows()}
+    return [FeatureTask(split, shard, str(input_root / shard),
+                        *(tuple(v) for v in pairs.get((split, shard), ((), ()))))
+            for split, shard in report.select("split", "shard").unique(maintain_order=True)
+            .iter_rows()]
 
 
 def _chunk_rows(spec, samples_per_chunk: int) -> int:
