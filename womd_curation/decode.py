@@ -681,9 +681,10 @@ def decode_scenario(data: bytes, *, path: str = "<bytes>", offset: int | None = 
     """Decode one serialised Scenario.
 
     Args:
-        with_map: False skips what curation does not need, about half the work: map
-            features then carry only their ids and kinds (no points or lane attributes) and
-            there are no signal states. Tracks and everything else are decoded in full.
+        with_map: False skips what curation does not need (map points, lane attributes and
+            signal states are not read; benchmarks/bench_stages.py measures curate with it):
+            map features then carry only their ids and kinds, with no points, and there are
+            no signal states. Tracks and everything else are decoded in full.
     Raises:
         DecodeError: the bytes are not a Scenario (naming path, record and offset): they do
             not parse, or they are empty or parse to a message without a scenario_id (every
