@@ -218,6 +218,9 @@ def main(argv: list[str] | None = None) -> int:
     except (WomdError, StageError, ArtifactError, RuntimeError) as e:
         print(f"pipelines: error: {e}", file=sys.stderr)
         return 1
+    except BrokenPipeError:  # e.g. `pipelines show ... | head`
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         print("pipelines: interrupted; finished shards are kept and a rerun resumes", file=sys.stderr)
         return 130
