@@ -10,7 +10,7 @@ from pathlib import Path
 
 from pipelines.artifacts import ArtifactError, ArtifactStore
 from pipelines.config import ConfigError, load_config
-from pipelines.execution import Execution
+from pipelines.execution import Execution, shared_clients
 from pipelines.stages import STAGES
 from pipelines.stages.base import RunContext, StageError
 from womd_curation.errors import WomdError
@@ -114,10 +114,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         check = getattr(STAGES[name], "check_config", None)
         if check is not None:
             check(ctx.section(name))
-    for name in stages:
-        manifest, hit = STAGES[name].run(ctx)
-        verdict = "cache hit, skipped" if hit else f"built in {manifest.wall_time_s:.1f} s"
-        print(f"{manifest.ref}: {verdict}; {json.dumps(manifest.counts, sort_keys=True)}")
+    with shared_clients():  # one Dask cluster for the whole chain
+        for name in stages:
+            manifest, hit = STAGES[name].run(ctx)
+            verdict = "cache hit, skipped" if hit else f"built in {manifest.wall_time_s:.1f} s"
+            print(f"{manifest.ref}: {verdict}; {json.dumps(manifest.counts, sort_keys=True)}")
     return 0
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from pipelines.artifacts import ArtifactStore
 from pipelines.config import load_config
-from pipelines.execution import Execution
+from pipelines.execution import Execution, shared_clients
 from pipelines.plots import plot_store_samples
 from pipelines.stages import STAGES
 from pipelines.stages.base import RunContext
@@ -67,10 +67,12 @@ def run_demo(out: Path, scenarios: int = 256, workers: int = 2) -> int:
     ctx = RunContext(store=ArtifactStore(out / "artifacts"), config=config,
                      execution=Execution(workers=workers), input=str(shards))
     manifests = {}
-    for name, stage in STAGES.items():
-        manifest, hit = stage.run(ctx)
-        manifests[name] = manifest
-        print(f"{manifest.ref}: {'cache hit' if hit else f'built in {manifest.wall_time_s:.1f} s'}")
+    with shared_clients():  # one Dask cluster for the whole chain
+        for name, stage in STAGES.items():
+            manifest, hit = stage.run(ctx)
+            manifests[name] = manifest
+            print(f"{manifest.ref}: "
+                  f"{'cache hit' if hit else f'built in {manifest.wall_time_s:.1f} s'}")
     figures = plot_store_samples(ctx.store, manifests["features"], out / "figures", n=6)
     print("\nsummary")
     for line in _summary(ctx, manifests, figures):

@@ -9,6 +9,7 @@ on the number of workers, on the scheduler or on completion order.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import logging
 import os
 import sys
@@ -39,9 +40,39 @@ class Execution:
         return self.workers if self.workers > 0 else (os.cpu_count() or 1)
 
 
+_shared: contextvars.ContextVar[contextlib.ExitStack | None] = contextvars.ContextVar(
+    "shared_clients", default=None)
+_clients: dict[Execution, Any] = {}
+
+
+@contextlib.contextmanager
+def shared_clients() -> Iterator[None]:
+    """Within this block, stages that run tasks share one client per Execution (started on
+    first use, so cache hits start nothing), instead of each starting its own cluster."""
+    with contextlib.ExitStack() as stack:
+        token = _shared.set(stack)
+        try:
+            yield
+        finally:
+            _shared.reset(token)
+            _clients.clear()
+
+
 @contextlib.contextmanager
 def dask_client(execution: Execution) -> Iterator[Any]:
     """A `distributed.Client`: on the given scheduler, or on a new LocalCluster."""
+    stack = _shared.get()
+    if stack is None:
+        with _new_client(execution) as client:
+            yield client
+        return
+    if execution not in _clients:
+        _clients[execution] = stack.enter_context(_new_client(execution))
+    yield _clients[execution]
+
+
+@contextlib.contextmanager
+def _new_client(execution: Execution) -> Iterator[Any]:
     from distributed import Client, LocalCluster
 
     if execution.scheduler:
