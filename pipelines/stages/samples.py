@@ -10,9 +10,8 @@ import zarr
 
 from pipelines.artifacts import ArtifactStore, Manifest
 from pipelines.stages.base import StageError
-
-FEATURES_STAGE = "features"
-STORE = "samples.zarr"
+from pipelines.stages.features import STAGE as FEATURES_STAGE
+from pipelines.stages.features import STORE
 
 
 def store_path(store: ArtifactStore, features: Manifest) -> Path:
