@@ -10,7 +10,7 @@ import pytest
 from womd_curation.decode import _FastDecoder, decode_scenario, scenario_from_proto
 from womd_curation.errors import DecodeError
 from womd_curation.proto import scenario_pb2 as pb
-from womd_curation.scenario import FeatureKind, Scenario
+from womd_curation.scenario import FeatureKind
 
 
 def assert_same(a, b, name="scenario"):

@@ -188,7 +188,7 @@ def test_signal_channel_matches_current_step(scenario):
 def test_future_gaps_interpolated_mask_keeps_truth(scenario, samples):
     """Track 43 is invalid at future steps 16-18, 30, 76-77 (interior) and 86-90 (trailing)."""
     smp = samples[43]
-    t, cur = scenario.tracks, scenario.current_time_index
+    cur = scenario.current_time_index
     fv = smp["future_valid"]
     np.testing.assert_array_equal(np.flatnonzero(~fv) + cur + 1, [16, 17, 18, 30, 76, 77,
                                                                    86, 87, 88, 89, 90])

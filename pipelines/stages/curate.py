@@ -8,7 +8,6 @@ with `--on-error skip` a corrupt record has one row with reason `corrupt: ...`.
 from __future__ import annotations
 
 import io
-import logging
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +21,7 @@ from pipelines.execution import run_tasks
 from pipelines.stages.base import RunContext, StageError, build_artifact
 from womd_curation.curation import CurationConfig, curate_scenario
 from womd_curation.decode import decode_scenario
-from womd_curation.errors import DecodeError, ShardError, WomdError
+from womd_curation.errors import DecodeError, ShardError
 from womd_curation.sources import WOMD_SPLITS, find_split_shards
 from womd_curation.tfrecord import read_records
 
@@ -180,5 +179,5 @@ def _fail_on_corrupt(ctx: RunContext, table: pa.Table, tasks: list[ShardTask]) -
                      row["byte_offset"], row["record_index"])
 
 
-__all__ = ["REPORT_FILE", "SCHEMA", "STAGE", "ShardTask", "WomdError", "check_config",
+__all__ = ["REPORT_FILE", "SCHEMA", "STAGE", "ShardTask", "check_config",
            "curate_shard", "run"]
