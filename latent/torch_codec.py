@@ -91,6 +91,16 @@ class TorchTrajectoryCodec(nn.Module):
     ) -> TorchTrajectoryCodec:
         return cls(codec, dtype=dtype or torch.float32).to(device)
 
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Tensor],
+                        dtype: torch.dtype = torch.float32) -> TorchTrajectoryCodec:
+        """Rebuild from :meth:`state_dict` (e.g. stored in a checkpoint), without the fit."""
+        module = cls.__new__(cls)
+        nn.Module.__init__(module)
+        for name in AffineMaps._fields:
+            module.register_buffer(name, state[name].detach().to(torch.float64).to(dtype))
+        return module
+
     @property
     def n_components(self) -> int:
         return int(self.enc_matrix.shape[1])

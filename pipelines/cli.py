@@ -116,9 +116,13 @@ def cmd_run(args: argparse.Namespace) -> int:
             check(ctx.section(name))
     with shared_clients():  # one Dask cluster for the whole chain
         for name in stages:
-            manifest, hit = STAGES[name].run(ctx)
-            verdict = "cache hit, skipped" if hit else f"built in {manifest.wall_time_s:.1f} s"
-            print(f"{manifest.ref}: {verdict}; {json.dumps(manifest.counts, sort_keys=True)}")
+            if name == "train" and args.stage == "all":  # every model evaluate needs
+                results = STAGES[name].run_variants(ctx)
+            else:
+                results = [STAGES[name].run(ctx)]
+            for manifest, hit in results:
+                verdict = "cache hit, skipped" if hit else f"built in {manifest.wall_time_s:.1f} s"
+                print(f"{manifest.ref}: {verdict}; {json.dumps(manifest.counts, sort_keys=True)}")
     return 0
 
 

@@ -3,6 +3,6 @@
 
 from __future__ import annotations
 
-from pipelines.stages import curate, features, latents, pca, stats
+from pipelines.stages import curate, evaluate, features, latents, pca, stats, train
 
-STAGES = {m.STAGE: m for m in (curate, features, stats, pca, latents)}
+STAGES = {m.STAGE: m for m in (curate, features, stats, pca, latents, train, evaluate)}

@@ -1,0 +1,74 @@
+"""The Planner: a trained latent diffusion model + a sampler + the trajectory codec.
+
+    planner = Planner.from_checkpoint("artifacts/train/<fp>/best.pt")
+    futures = planner.sample(batch, k=20, num_steps=100, seed=0)     # (B, 20, 80, 2) metres
+
+Each scene is encoded once; its share of the denoiser's first layer is computed once; then
+all K samples of all B scenes are denoised together as one (B*K, 16) batch. The output is in
+metres in the ego frame (the codec's full inverse: latent de-normalisation, inverse PCA,
+isotropic de-normalisation).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+
+import torch
+from torch import Tensor
+
+from latent.torch_codec import TorchTrajectoryCodec
+from models.checkpoint import CheckpointError, load_checkpoint, restore_model
+from models.networks import LatentDiffusion
+from models.samplers import make_sampler
+
+
+class Planner:
+    """Samples K futures per scene from a LatentDiffusion model."""
+
+    def __init__(self, model: LatentDiffusion, codec: TorchTrajectoryCodec,
+                 sampler: str = "ddim", eta: float = 0.0, clip_sample: bool = True) -> None:
+        self.model = model.eval()
+        self.codec = codec
+        self.sampler = make_sampler(sampler, model.schedule.alphas_cumprod, eta, clip_sample)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, device: torch.device | str = "cpu",
+                        **sampler_options) -> Planner:
+        payload = load_checkpoint(path)
+        model, codec = restore_model(payload, device)
+        if not isinstance(model, LatentDiffusion):
+            raise CheckpointError(f"{path}: a {payload['model_config']['model']} checkpoint, "
+                                  f"not a diffusion model")
+        return cls(model, codec, **sampler_options)
+
+    @property
+    def device(self) -> torch.device:
+        return self.model.schedule.betas.device
+
+    @torch.no_grad()
+    def sample_latents(self, batch: Mapping[str, Tensor], k: int = 20,
+                       num_steps: int | None = 100,
+                       seed: int = 0, goal_mode: str = "use") -> Tensor:
+        """z_norm samples (B, K, 16); `goal_mode` "use", "drop" (the no-goal embedding) or
+        "zero" (the goal embedding zeroed); num_steps None: all T (DDPM). Seeded: same batch and
+        seed, same samples."""
+        model = self.model
+        scene = model.encoder(batch, goal_mode=goal_mode)                    # (B, d)
+        b = scene.shape[0]
+        cond = model.denoiser.condition(scene).repeat_interleave(k, dim=0)   # (B*K, hidden)
+        generator = torch.Generator(device=self.device).manual_seed(int(seed))
+        z = torch.randn((b * k, model.config.latent_dim), generator=generator,
+                        device=self.device)
+        self.sampler.set_timesteps(num_steps)
+        for t in self.sampler.timesteps:
+            t_emb = model.time_embedding(t.reshape(1).to(self.device))          # (1, time_dim)
+            eps = model.denoiser.forward_conditioned(z, cond + model.denoiser.time_bias(t_emb))
+            z = self.sampler.step(eps, int(t), z, generator)
+        return z.reshape(b, k, -1)
+
+    @torch.no_grad()
+    def sample(self, batch: Mapping[str, Tensor], k: int = 20, num_steps: int | None = 100,
+               seed: int = 0, goal_mode: str = "use") -> Tensor:
+        """Futures in metres, ego frame, (B, K, 80, 2)."""
+        return self.codec.decode(self.sample_latents(batch, k, num_steps, seed, goal_mode))

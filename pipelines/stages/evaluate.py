@@ -1,0 +1,305 @@
+"""`pipelines run evaluate`: the paper's experiments on a split with ground truth.
+
+Experiments (`evaluate.experiment`):
+    main      constant velocity, BC-MLP, diffusion with the route goal (DDIM, N, K)
+    sweep     the route model with DDIM N in `sweep_steps`: accuracy and time per scene
+    ablation  no goal (the route model's goal-dropout path, and its goal embedding zeroed),
+              the endpoint model, the route model
+    all       the three
+
+The models are the newest train artifacts of each kind on the same latents artifact and
+with `evaluate.train_preset`. Outputs: `results.parquet` (one row per sample x run x K:
+every metric, the maneuver, wall time per scene), `summary.json`, `tables.md`, and the
+figures `fanout.png`, `sampler_sweep.png`, `error_by_maneuver.png`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+import torch
+
+from features.dataset import load_split
+from models.checkpoint import CheckpointError, load_checkpoint, restore_model
+from models.evaluation import (EVAL_ARRAYS, Predict, bc_predict, constant_velocity_predict,
+                               diffusion_predict, evaluate)
+from models.figures import plot_by_maneuver, plot_fanout, plot_sweep
+from models.planner import Planner
+from pipelines.artifacts import ArtifactStore, ArtifactWriter, Manifest
+from pipelines.stages import features as features_stage
+from pipelines.stages import latents as latents_stage
+from pipelines.stages import samples, train
+from pipelines.stages.base import RunContext, StageError, build_artifact
+
+STAGE = "evaluate"
+SCHEMA_VERSION = 1
+log = logging.getLogger("pipelines")
+METRICS = ("min_ade", "min_fde", "miss", "min_ade_3s", "min_fde_3s", "miss_3s",
+           "min_ade_5s", "min_fde_5s", "miss_5s", "min_ade_8s", "min_fde_8s", "miss_8s")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One evaluated configuration. `variant` names the train.VARIANTS model (None: CV)."""
+
+    method: str
+    variant: str | None
+    goal: str          # the goal given at inference, as reported
+    goal_mode: str     # "use", "drop" (no-goal embedding), "zero" (zeroed goal embedding)
+    sampler: str
+    num_steps: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.method}|{self.variant}|{self.goal}|{self.sampler}|{self.num_steps}"
+
+
+def check_config(section: dict[str, Any]) -> None:
+    from pipelines.config import ConfigError
+    if section["k_womd"] > section["k"]:
+        raise ConfigError(f"evaluate.k_womd: must be <= evaluate.k ({section['k']}), got "
+                          f"{section['k_womd']}")
+
+
+def experiments(config: dict[str, Any]) -> dict[str, list[RunSpec]]:
+    s = config["sampler"]
+    n = config["num_steps"] if s == "ddim" else 0  # 0: DDPM runs all T steps
+    route = RunSpec("diffusion", "diffusion_route", "route", "use", s, n)
+    plan = {
+        "main": [RunSpec("constant_velocity", None, "none", "use", "-", 0),
+                 RunSpec("bc_mlp", "bc_mlp", "route", "use", "-", 0), route],
+        "sweep": [RunSpec("diffusion", "diffusion_route", "route", "use", "ddim", m)
+                  for m in config["sweep_steps"]],
+        "ablation": [RunSpec("diffusion", "diffusion_route", "none (goal dropout)", "drop", s, n),
+                     RunSpec("diffusion", "diffusion_route", "none (zeroed embedding)", "zero",
+                             s, n),
+                     RunSpec("diffusion", "diffusion_endpoint", "endpoint", "use", s, n),
+                     route],
+    }
+    chosen = list(plan) if config["experiment"] == "all" else [config["experiment"]]
+    return {name: plan[name] for name in chosen}
+
+
+def find_model(store: ArtifactStore, latents: Manifest, variant: str, preset: str) -> Manifest:
+    """The newest train artifact of a variant, on these latents, with this preset."""
+    want = train.VARIANTS[variant]
+    hits = [m for m in store.list_stage(train.STAGE)
+            if m.inputs.get(latents_stage.STAGE) == latents.fingerprint
+            and m.config.get("preset") == preset
+            and all(m.config["model"][k] == v for k, v in want.items())]
+    if not hits:
+        sets = " ".join(f"--set train.{k}={v}" for k, v in want.items())
+        raise StageError(f"no trained {variant} model ({preset} preset) on {latents.ref}: run "
+                         f"`pipelines run train --set train.preset={preset} {sets}`")
+    return hits[-1]
+
+
+def _load_arrays(ctx: RunContext, features: Manifest, split: str, limit: int
+                 ) -> tuple[dict[str, np.ndarray], pl.DataFrame]:
+    names = samples.splits(ctx.store, features)
+    if split not in names:
+        raise StageError(f"{features.ref} has no {split!r} split (it has {names})")
+    if split == "testing":
+        raise StageError(f"evaluate needs ground-truth futures; WOMD's testing split has none: "
+                         f"use evaluate.split = \"validation\"")
+    arrays = load_split(samples.store_path(ctx.store, features) / split, EVAL_ARRAYS)
+    if limit > 0:
+        arrays = {k: v[:limit] for k, v in arrays.items()}
+    if len(arrays["future"]) == 0 or not arrays["future_valid"].any():
+        raise StageError(f"{features.ref}/{split} has no valid ground-truth future to score")
+    index = pl.read_parquet(ctx.store.path(features_stage.STAGE, features.fingerprint)
+                            / features_stage.INDEX_FILE,
+                            columns=["split", "sample_index", "sample_id", "maneuver"])
+    index = index.filter(pl.col("split") == split).sort("sample_index").head(
+        len(arrays["future"]))
+    return arrays, index
+
+
+def run(ctx: RunContext) -> tuple[Manifest, bool]:
+    config = ctx.section(STAGE)
+    latents = ctx.upstream_manifest(latents_stage.STAGE)
+    features = ctx.store.resolve(f"{samples.FEATURES_STAGE}@"
+                                 f"{latents.inputs[samples.FEATURES_STAGE]}")
+    plan = experiments(config)
+    preset = (ctx.section(train.STAGE)["preset"] if config["train_preset"] == "train"
+              else config["train_preset"])
+    variants = sorted({r.variant for runs in plan.values() for r in runs if r.variant})
+    models = {v: find_model(ctx.store, latents, v, preset) for v in variants}
+    inputs = {latents_stage.STAGE: latents.fingerprint,
+              samples.FEATURES_STAGE: features.fingerprint,
+              **{f"{train.STAGE}.{v}": m.fingerprint for v, m in models.items()}}
+
+    def build(writer: ArtifactWriter) -> dict:
+        return _evaluate(ctx, writer.out_dir, config, features, plan, models)
+
+    return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
+
+
+def _predictor(run: RunSpec, loaded: dict[str, Any], config: dict[str, Any]) -> Predict:
+    if run.variant is None:
+        return constant_velocity_predict
+    model, codec = loaded[run.variant]
+    if run.method == "bc_mlp":
+        return bc_predict(model, run.goal_mode)
+    planner = Planner(model, codec, run.sampler, config["eta"], config["clip_sample"])
+    return diffusion_predict(planner, config["k"], run.num_steps or None, config["seed"],
+                             run.goal_mode)
+
+
+def _load_models(ctx: RunContext, models: dict[str, Manifest]) -> dict[str, Any]:
+    loaded = {}
+    for variant, m in models.items():
+        path = ctx.store.path(train.STAGE, m.fingerprint) / "best.pt"
+        try:
+            payload = load_checkpoint(path)
+            model, codec = restore_model(payload)
+        except (CheckpointError, KeyError, RuntimeError) as e:
+            raise StageError(f"{m.ref}: {e}") from None
+        loaded[variant] = (model, codec)
+    return loaded
+
+
+def _fanout_positions(index: pl.DataFrame, n: int) -> list[int]:
+    firsts = index.group_by("maneuver", maintain_order=True).first()
+    order = ["left", "right", "straight", "u_turn", "stationary"]
+    picks = [int(firsts.filter(pl.col("maneuver") == m)["sample_index"][0]) for m in order
+             if m in set(firsts["maneuver"].to_list())]
+    rest = [int(i) for i in index["sample_index"].to_list() if int(i) not in picks]
+    return (picks + rest)[:n]
+
+
+def _evaluate(ctx: RunContext, out: Path, config: dict[str, Any], features: Manifest,
+              plan: dict[str, list[RunSpec]], models: dict[str, Manifest]) -> dict:
+    torch.manual_seed(config["seed"])
+    arrays, index = _load_arrays(ctx, features, config["split"], config["max_samples"])
+    loaded = _load_models(ctx, models)
+    ks = sorted({config["k"], config["k_womd"]}, reverse=True)
+    fan_pos = _fanout_positions(index, config["fanout_scenes"])
+    runs = {r.key: r for rs in plan.values() for r in rs}
+    frames, summary, kept = [], {}, {}
+    for i, (key, r) in enumerate(runs.items(), 1):
+        variant_cfg = ({} if r.variant is None
+                       else models[r.variant].config["model"])
+        goal = variant_cfg.get("goal", "route")
+        p = variant_cfg.get("num_map_polylines", 0)
+        metrics, times, keep = evaluate(_predictor(r, loaded, config), arrays, goal, p, ks,
+                                        config["batch_scenes"], keep=fan_pos)
+        kept[key] = keep
+        for k in ks:
+            frame = index.select("sample_id", "sample_index", "maneuver").with_columns(
+                pl.lit(r.method).alias("method"), pl.lit(r.goal).alias("goal"),
+                pl.lit(r.sampler).alias("sampler"), pl.lit(r.num_steps).alias("num_steps"),
+                pl.lit(k).alias("k"),
+                pl.lit(models[r.variant].ref if r.variant else None, pl.String).alias("model"),
+                *[pl.Series(name, metrics[k][name]) for name in METRICS],
+                pl.Series("wall_time_per_scene_s", times))
+            frames.append(frame)
+            summary[f"{key}|{k}"] = _summarise(frame, r, k, times)
+        log.info("evaluate %d/%d: %s goal=%s %s N=%s: minADE %.3f m, minFDE %.3f m (K=%d), "
+                 "%.1f ms/scene", i, len(runs), r.method, r.goal, r.sampler, r.num_steps,
+                 summary[f"{key}|{ks[0]}"]["min_ade"], summary[f"{key}|{ks[0]}"]["min_fde"],
+                 ks[0], 1e3 * float(np.mean(times)))
+    results = pl.concat(frames).with_columns(pl.lit(config["split"]).alias("split"))
+    results.write_parquet(out / "results.parquet")
+    tables = _tables(plan, summary, results, config)
+    (out / "tables.md").write_text(tables + "\n")
+    (out / "summary.json").write_text(json.dumps(
+        {"experiments": {name: [r.key for r in rs] for name, rs in plan.items()},
+         "runs": summary}, indent=2, allow_nan=True) + "\n")
+    figures = _figures(out, plan, summary, results, arrays, index, fan_pos, kept, config)
+    return {"samples": len(index), "runs": len(runs), "rows": results.height,
+            "split": config["split"], "figures": figures,
+            "experiments": {name: [_short(summary[f"{r.key}|{config['k']}"]) for r in rs]
+                            for name, rs in plan.items()}}
+
+
+def _mean(series: pl.Series) -> float | None:
+    v = series.drop_nans().drop_nulls()
+    return float(v.mean()) if len(v) else None
+
+
+def _summarise(frame: pl.DataFrame, r: RunSpec, k: int, times: np.ndarray) -> dict[str, Any]:
+    row: dict[str, Any] = {"method": r.method, "goal": r.goal, "sampler": r.sampler,
+                           "num_steps": r.num_steps, "k": k, "n": frame.height}
+    for name in METRICS:
+        row[name] = _mean(frame[name])
+        row[f"n_{name}"] = int(frame[name].is_not_nan().sum())
+    row["ms_per_scene"] = 1e3 * float(np.mean(times))
+    return row
+
+
+def _short(row: dict[str, Any]) -> dict[str, Any]:
+    return {k: row[k] for k in ("method", "goal", "num_steps", "k", "min_ade", "min_fde",
+                                "miss", "ms_per_scene")}
+
+
+def _fmt(v: Any, digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
+
+
+def _tables(plan: dict[str, list[RunSpec]], summary: dict[str, dict], results: pl.DataFrame,
+            config: dict[str, Any]) -> str:
+    cols = ("method", "goal", "sampler", "num_steps", "k", "min_ade", "min_fde", "miss",
+            "min_fde_3s", "min_fde_5s", "min_fde_8s", "miss_8s", "ms_per_scene")
+    heads = ("method", "goal", "sampler", "N", "K", "minADE", "minFDE", "MR@2m",
+             "minFDE@3s", "@5s", "@8s", "WOMD MR@8s", "ms/scene")
+    parts = []
+    for name, runs in plan.items():
+        lines = [f"## {name}", "", "| " + " | ".join(heads) + " |",
+                 "|" + "---|" * len(heads)]
+        for k in sorted({config["k"], config["k_womd"]}, reverse=True):
+            for r in runs:
+                row = summary[f"{r.key}|{k}"]
+                lines.append("| " + " | ".join(
+                    _fmt(row[c], 1 if c == "ms_per_scene" else 3) for c in cols) + " |")
+        parts.append("\n".join(lines))
+    by_man = (results.filter(pl.col("k") == config["k"])
+              .group_by("method", "goal", "sampler", "num_steps", "maneuver")
+              .agg(pl.col("min_ade").fill_nan(None).mean(), pl.len().alias("n"))
+              .sort("method", "goal", "num_steps", "maneuver"))
+    lines = ["## minADE by maneuver (K = %d)" % config["k"], "",
+             "| method | goal | N | maneuver | samples | minADE |", "|---|---|---|---|---|---|"]
+    for row in by_man.iter_rows(named=True):
+        lines.append(f"| {row['method']} | {row['goal']} | {row['num_steps']} | "
+                     f"{row['maneuver']} | {row['n']} | {_fmt(row['min_ade'])} |")
+    parts.append("\n".join(lines))
+    return "\n\n".join(parts)
+
+
+def _figures(out: Path, plan, summary, results: pl.DataFrame, arrays, index: pl.DataFrame,
+             fan_pos: list[int], kept: dict, config: dict[str, Any]) -> list[str]:
+    k = config["k"]
+    written = []
+    if "sweep" in plan:
+        rows = [summary[f"{r.key}|{k}"] for r in plan["sweep"]]
+        written.append(plot_sweep([r["num_steps"] for r in rows], [r["min_ade"] for r in rows],
+                                  [r["min_fde"] for r in rows],
+                                  [r["ms_per_scene"] for r in rows], out / "sampler_sweep.png"))
+    if "ablation" in plan and fan_pos:
+        panels = {"none (goal dropout)": plan["ablation"][0], "endpoint": plan["ablation"][2],
+                  "route": plan["ablation"][3]}
+        scenes = [{name: a[p] for name, a in arrays.items()} for p in fan_pos]
+        samples_ = {(i, name): kept[r.key][p] for name, r in panels.items()
+                    for i, p in enumerate(fan_pos)}
+        by_pos = {int(r["sample_index"]): r for r in index.iter_rows(named=True)}
+        titles = [f"{by_pos[p]['sample_id']} ({by_pos[p]['maneuver']})" for p in fan_pos]
+        written.append(plot_fanout(scenes, list(panels), samples_, titles, out / "fanout.png"))
+    if "main" in plan:
+        table: dict[str, dict[str, float]] = {}
+        main = results.filter(pl.col("k") == k)
+        for r in plan["main"]:
+            sel = main.filter((pl.col("method") == r.method) & (pl.col("goal") == r.goal)
+                              & (pl.col("num_steps") == r.num_steps))
+            agg = sel.group_by("maneuver").agg(pl.col("min_ade").fill_nan(None).mean())
+            table[r.method] = dict(zip(agg["maneuver"].to_list(), agg["min_ade"].to_list()))
+        written.append(plot_by_maneuver(table, out / "error_by_maneuver.png"))
+    return [p.name for p in written]

@@ -1,0 +1,254 @@
+"""`pipelines run train`: one model (the diffusion planner, or the BC-MLP baseline) trained on
+the features and latents artifacts.
+
+Inputs: the newest latents artifact (or `--from latents@FP`), the features and pca
+artifacts it was built from. Trains on the `training` split's samples (by default those
+whose 80 future steps are all valid: the latents of the others encode interpolated or held
+positions), validates on a fixed set of `validation` samples with fixed (t, noise) draws.
+Checkpoints go to the artifact's staging folder, so a killed run resumes from the latest
+one. The artifact holds `best.pt` (lowest validation loss), `last.pt` (the full final
+state), `metrics.jsonl`, `loss_curve.png` and, when tensorboard is installed, `tensorboard/`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import zarr
+
+from latent.codec import TrajectoryCodec
+from models.checkpoint import CheckpointError
+from models.config import ModelConfig, TrainConfig, preset
+from models.data import load_split_data
+from models.inputs import input_statistics
+from models.networks import InputShapes, build_model, parameter_count
+from models.train import BEST, LATEST, Trainer
+from pipelines.artifacts import ArtifactWriter, Manifest
+from pipelines.stages import latents as latents_stage
+from pipelines.stages import pca as pca_stage
+from pipelines.stages import samples
+from pipelines.stages.base import RunContext, StageError, build_artifact
+
+STAGE = "train"
+SCHEMA_VERSION = 1
+TRAIN_SPLIT, VAL_SPLIT = "training", "validation"
+log = logging.getLogger("pipelines")
+
+VARIANTS = {
+    "diffusion_route": {"model": "diffusion", "goal": "route"},
+    "diffusion_endpoint": {"model": "diffusion", "goal": "endpoint"},
+    "bc_mlp": {"model": "bc_mlp", "goal": "route"},
+}
+"""The models the evaluate stage's experiments use (`pipelines run all` trains them all)."""
+
+
+def resolve_config(section: dict[str, Any]) -> dict[str, Any]:
+    """[train] -> the full resolved configuration (the preset expanded, overrides applied)."""
+    model, train = preset(section["preset"], section["model"], section["goal"],
+                          section["goal_dropout"])
+    overrides = {k: section[k] for k in ("steps", "batch_size", "checkpoint_every")
+                 if section[k] > 0}
+    train = TrainConfig.from_dict({**train.to_dict(), **overrides, "seed": section["seed"]})
+    if train.val_every > train.steps:
+        train = TrainConfig.from_dict({**train.to_dict(), "val_every": train.steps})
+    return {"preset": section["preset"], "model": model.to_dict(), "train": train.to_dict(),
+            "complete_only": section["complete_only"], "device": section["device"]}
+
+
+def run_variants(ctx: RunContext, variants: dict[str, dict[str, str]] | None = None
+                 ) -> list[tuple[Manifest, bool]]:
+    """Train every variant (default: VARIANTS, what the evaluate experiments need), each the
+    [train] table with its model and goal overridden."""
+    results = []
+    for over in (variants or VARIANTS).values():
+        section = {**ctx.section(STAGE), **over}
+        results.append(run(replace(ctx, config={**ctx.config, STAGE: section})))
+    return results
+
+
+def check_config(section: dict[str, Any]) -> None:
+    from pipelines.config import ConfigError
+    try:
+        resolve_config(section)
+    except ValueError as e:
+        raise ConfigError(f"train: {e}") from None
+
+
+def upstream(ctx: RunContext) -> tuple[Manifest, Manifest, Manifest]:
+    """(latents, features, pca) manifests to train on; a one-line error when they disagree."""
+    store = ctx.store
+    if "latents" not in ctx.upstream and samples.FEATURES_STAGE in ctx.upstream:
+        features = ctx.upstream_manifest(samples.FEATURES_STAGE)
+        built = [m for m in store.list_stage(latents_stage.STAGE)
+                 if m.inputs.get(samples.FEATURES_STAGE) == features.fingerprint]
+        if not built:
+            raise StageError(f"{features.ref} has no latents artifact: run `pipelines run "
+                             f"stats`, `pca` and `latents` on it first")
+        lat = built[-1]
+    else:
+        lat = ctx.upstream_manifest(latents_stage.STAGE)
+    features = store.resolve(f"{samples.FEATURES_STAGE}@{lat.inputs[samples.FEATURES_STAGE]}")
+    pca = store.resolve(f"{pca_stage.STAGE}@{lat.inputs[pca_stage.STAGE]}")
+    if pca_stage.STAGE in ctx.upstream:
+        chosen = ctx.upstream_manifest(pca_stage.STAGE)
+        if chosen.fingerprint != pca.fingerprint:
+            raise StageError(f"{lat.ref} was encoded with {pca.ref}, not {chosen.ref}: run "
+                             f"`pipelines run latents --from {chosen.ref}` first")
+    if samples.FEATURES_STAGE in ctx.upstream:
+        chosen = ctx.upstream_manifest(samples.FEATURES_STAGE)
+        if chosen.fingerprint != features.fingerprint:
+            raise StageError(f"{lat.ref} was built from {features.ref}, not {chosen.ref}")
+    return lat, features, pca
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise StageError("train.device = 'cuda' but no CUDA device is available")
+    return torch.device(name)
+
+
+def _latents(ctx: RunContext, lat: Manifest, split: str) -> tuple[np.ndarray, np.ndarray]:
+    root = ctx.store.path(latents_stage.STAGE, lat.fingerprint) / latents_stage.STORE
+    group = zarr.open_group(root / split, mode="r")
+    return np.asarray(group["z_norm"][...]), np.asarray(group["complete"][...])
+
+
+def load_data(ctx: RunContext, lat: Manifest, features: Manifest, split: str,
+              model: ModelConfig, complete_only: bool):
+    """(SplitData, number excluded as incomplete) of one split."""
+    z, complete = _latents(ctx, lat, split)
+    group = samples.open_split(ctx.store, features, split)
+    select = complete if complete_only else np.ones(len(z), bool)
+    data = load_split_data(group, z, select, model.num_map_polylines)
+    return data, int(len(z) - select.sum())
+
+
+def _stats_arrays(data) -> dict[str, np.ndarray]:
+    n = min(len(data), 50_000)
+    arrays = {k: v[:n] for k, v in data.small.items()}
+    if data.map_in_memory is not None:
+        arrays["map"], arrays["map_valid"] = (a[:n] for a in data.map_in_memory)
+    else:
+        p = data.num_map_polylines or data.map_group["map"].shape[1]
+        rows = data.rows[:n]
+        arrays["map"] = np.asarray(data.map_group["map"][:, :p])[rows]
+        arrays["map_valid"] = np.asarray(data.map_group["map_valid"][:, :p])[rows]
+    return arrays
+
+
+def run(ctx: RunContext) -> tuple[Manifest, bool]:
+    section = ctx.section(STAGE)
+    config = resolve_config(section)
+    lat, features, pca = upstream(ctx)
+    inputs = {latents_stage.STAGE: lat.fingerprint, samples.FEATURES_STAGE: features.fingerprint,
+              pca_stage.STAGE: pca.fingerprint}
+    names = samples.splits(ctx.store, features)
+    if TRAIN_SPLIT not in names:
+        raise StageError(f"{features.ref} has no {TRAIN_SPLIT!r} split (it has {names})")
+
+    def build(writer: ArtifactWriter) -> dict:
+        return _train(ctx, writer, config, lat, features, pca, names)
+
+    return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
+
+
+def _train(ctx: RunContext, writer: ArtifactWriter, config: dict, lat: Manifest,
+           features: Manifest, pca: Manifest, names: list[str]) -> dict:
+    mcfg = ModelConfig.from_dict(config["model"])
+    tcfg = TrainConfig.from_dict(config["train"])
+    device = _device(config["device"])
+    codec = TrajectoryCodec.load(ctx.store.path(pca_stage.STAGE, pca.fingerprint)
+                                 / pca_stage.CODEC_DIR)
+    if codec.n_components != mcfg.latent_dim:
+        raise StageError(f"{pca.ref} has {codec.n_components} components; the model expects "
+                         f"{mcfg.latent_dim}")
+    train, excluded = load_data(ctx, lat, features, TRAIN_SPLIT, mcfg, config["complete_only"])
+    if len(train) == 0:
+        raise StageError(f"{features.ref}: zero training samples ({excluded} excluded as "
+                         f"incomplete futures; set train.complete_only = false to use them)")
+    val, val_excluded = (load_data(ctx, lat, features, VAL_SPLIT, mcfg, True)
+                         if VAL_SPLIT in names else (None, 0))
+    map_shape = samples.open_split(ctx.store, features, TRAIN_SPLIT)["map"].shape
+    shapes = InputShapes(map_points=int(map_shape[2]), map_channels=int(map_shape[3]))
+    torch.manual_seed(tcfg.seed)
+    model = build_model(mcfg, shapes, input_statistics(_stats_arrays(train), mcfg.goal,
+                                                       mcfg.num_map_polylines),
+                        (codec.isotropic.min, codec.isotropic.max))
+    n_params = parameter_count(model)
+    log.info("train: %s/%s, %s configuration, %d parameters, %d training samples "
+             "(%d excluded: incomplete future), %d validation samples, device %s",
+             mcfg.model, mcfg.goal, config["preset"], n_params, len(train), excluded,
+             0 if val is None else len(val), device)
+    ckpt_dir = writer.partial_path("checkpoints")
+    metrics_path = writer.partial_path("metrics.jsonl")
+    if not (ckpt_dir / LATEST).exists():
+        metrics_path.unlink(missing_ok=True)
+
+    def on_metrics(record: dict) -> None:
+        with open(metrics_path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+
+    lineage = {"features": features.fingerprint, "latents": lat.fingerprint,
+               "pca": pca.fingerprint}
+    trainer = Trainer(model, mcfg, tcfg, train, val, ckpt_dir, codec.torch(dtype=torch.float64),
+                      shapes, lineage, config["preset"], device, on_metrics)
+    try:
+        result = trainer.run()
+    except CheckpointError as e:
+        raise StageError(str(e)) from None
+    out = writer.out_dir
+    (out / BEST).write_bytes((ckpt_dir / BEST).read_bytes())
+    (out / "last.pt").write_bytes((ckpt_dir / LATEST).read_bytes())
+    with open(out / "metrics.jsonl", "w") as f:
+        for record in result.history:
+            f.write(json.dumps(record) + "\n")
+    _figures(result.history, out, f"{mcfg.model}/{mcfg.goal} ({config['preset']})")
+    rates = [r["samples_per_s"] for r in result.history[1:]] or \
+        [r["samples_per_s"] for r in result.history]
+    last = result.history[-1] if result.history else {}
+    return {"model": mcfg.model, "goal": mcfg.goal, "preset": config["preset"],
+            "parameters": n_params, "steps": result.step, "train_samples": len(train),
+            "excluded_incomplete": excluded, "val_samples": 0 if val is None else len(val),
+            "val_excluded_incomplete": val_excluded,
+            "final_loss": last.get("loss"), "final_val_loss": last.get("val_loss"),
+            "best_val_loss": result.best_val_loss,
+            "median_samples_per_s": float(np.median(rates)) if rates else None,
+            "resumed_from_step": result.resumed_from, "device": str(device)}
+
+
+def _figures(history: list[dict], out: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot([r["step"] for r in history], [r["loss"] for r in history], label="training")
+    val = [(r["step"], r["val_loss"]) for r in history if r.get("val_loss") is not None]
+    if val:
+        ax.plot(*zip(*val), "o-", label="validation (fixed t, noise)")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "loss_curve.png", dpi=100)
+    plt.close(fig)
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is optional
+        return
+    tb = SummaryWriter(str(out / "tensorboard"))
+    for r in history:
+        for key in ("loss", "val_loss", "lr", "samples_per_s"):
+            if r.get(key) is not None:
+                tb.add_scalar(key, r[key], r["step"])
+    tb.close()
