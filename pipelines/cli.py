@@ -16,6 +16,7 @@ from pipelines.stages.base import RunContext, StageError
 from womd_curation.errors import WomdError
 
 log = logging.getLogger("pipelines")
+DATA_STAGES = ["curate", "features", "stats", "pca", "latents"]
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
@@ -52,12 +53,16 @@ def _non_negative(text: str) -> int:
 def _parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="pipelines", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    run = sub.add_parser("run", help="run a stage (or `all`)")
-    run.add_argument("stage", choices=[*STAGES, "all"])
+    run = sub.add_parser("run", help="run a stage, `data` (curate .. latents) or `all`")
+    run.add_argument("stage", choices=[*STAGES, "data", "all"])
     _add_run_options(run)
     demo = sub.add_parser("demo", help="synthetic shards -> every stage, with a summary")
     demo.add_argument("--out", default="demo_out", help="folder for shards, artifacts and figures")
-    demo.add_argument("--scenarios", type=int, default=256, help="training scenarios (validation: a quarter)")
+    demo.add_argument("--scenarios", type=int, default=2000, help="training scenarios (validation: a quarter)")
+    demo.add_argument("--scale", type=float, default=1.0,
+                      help="multiply the scenarios and the training steps (e.g. 4 for a longer run)")
+    demo.add_argument("--steps", type=int, default=None,
+                      help="training steps per model (default: 3000 x scale)")
     demo.add_argument("--workers", type=_non_negative, default=2)
     synth = sub.add_parser("synth", help="write synthetic WOMD-format shards")
     synth.add_argument("--out", required=True)
@@ -109,7 +114,7 @@ def _context(args: argparse.Namespace) -> RunContext:
 
 def cmd_run(args: argparse.Namespace) -> int:
     ctx = _context(args)
-    stages = list(STAGES) if args.stage == "all" else [args.stage]
+    stages = {"all": list(STAGES), "data": DATA_STAGES}.get(args.stage, [args.stage])
     for name in stages:  # every bad value is reported before any stage runs
         check = getattr(STAGES[name], "check_config", None)
         if check is not None:
@@ -188,7 +193,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipelines.demo import run_demo
 
-    return run_demo(Path(args.out), scenarios=args.scenarios, workers=args.workers)
+    return run_demo(Path(args.out), scenarios=args.scenarios, workers=args.workers,
+                    scale=args.scale, steps=args.steps)
 
 
 COMMANDS = {"run": cmd_run, "ls": cmd_ls, "show": cmd_show, "verify": cmd_verify,

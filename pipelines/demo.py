@@ -1,7 +1,10 @@
-"""`pipelines demo`: synthetic shards -> every stage -> a short summary.
+"""`pipelines demo`: synthetic shards -> every stage -> a short summary with the paper's tables.
 
-The embedded default is small enough for a laptop: a few dozen synthetic scenarios in a
-training and a validation split, the whole chain on a 2-worker LocalCluster.
+The embedded default is small enough for a laptop: 2000 training and 500 validation synthetic
+scenarios, the data stages on a 2-worker LocalCluster, then the demo configuration of the
+planner (route and endpoint diffusion models and the BC-MLP baseline, `train.preset =
+"demo"`) and every evaluation experiment. `--scale` multiplies the scenarios and the
+training steps.
 """
 
 from __future__ import annotations
@@ -13,12 +16,16 @@ from pipelines.config import load_config
 from pipelines.execution import Execution, shared_clients
 from pipelines.plots import plot_store_samples
 from pipelines.stages import STAGES
+from pipelines.stages import train as train_stage
 from pipelines.stages.base import RunContext
 from womd_curation.synthetic import SyntheticConfig, generate_shards
 
 
+DEMO_STEPS = 3000
+
+
 def _make_shards(root: Path, scenarios: int) -> Path:
-    splits = {"training": (scenarios, 4, 0), "validation": (max(scenarios // 4, 4), 1, 1)}
+    splits = {"training": (scenarios, 8, 0), "validation": (max(scenarios // 4, 4), 2, 1)}
     for split, (n, shards, seed) in splits.items():
         if not any((root / split).glob("*.tfrecord*")):
             generate_shards(root / split, SyntheticConfig(num_scenarios=n, num_shards=shards,
@@ -57,22 +64,58 @@ def _summary(ctx: RunContext, manifests: dict, figures: list[Path]) -> list[str]
     lines.append(f"          {pca_dir / 'latent_anatomy.png'}")
     if figures:
         lines.append(f"          {len(figures)} sample figures in {figures[0].parent}")
+    for m in manifests.get("train_all", []):
+        t = m.counts
+        val = t["best_val_loss"]
+        lines.append(f"train     {t['model']}/{t['goal']} ({t['preset']} configuration, "
+                     f"{t['parameters']:,} parameters): {t['steps']} steps on "
+                     f"{t['train_samples']} samples ({t['excluded_incomplete']} excluded: "
+                     f"incomplete future), best validation loss "
+                     f"{'-' if val is None else f'{val:.4f}'}; "
+                     f"{ctx.store.path('train', m.fingerprint) / 'loss_curve.png'}")
+    if "evaluate" in manifests:
+        e = manifests["evaluate"]
+        root = ctx.store.path("evaluate", e.fingerprint)
+        lines.append(f"evaluate  {e.counts['samples']} {e.counts['split']} samples, "
+                     f"{e.counts['runs']} runs; per-sample results {root / 'results.parquet'}")
+        lines += ["          figures: " + ", ".join(str(root / f) for f in e.counts["figures"])]
+        lines += ["", *_tables_k(root / "tables.md", e.config["k"])]
     return lines
 
 
-def run_demo(out: Path, scenarios: int = 256, workers: int = 2) -> int:
+def _tables_k(path: Path, k: int) -> list[str]:
+    """The K = k rows of every table in tables.md (the K = 6 rows stay in the file)."""
+    out = []
+    for line in path.read_text().splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if line.startswith("## minADE by maneuver"):
+            break
+        if line.startswith("|") and len(cells) > 4 and cells[4].isdigit() and int(cells[4]) != k:
+            continue
+        out.append(line)
+    return out
+
+
+def run_demo(out: Path, scenarios: int = 2000, workers: int = 2, scale: float = 1.0,
+             steps: int | None = None) -> int:
+    """The whole chain; `scale` multiplies the scenarios and the steps (default DEMO_STEPS)."""
     out.mkdir(parents=True, exist_ok=True)
-    shards = _make_shards(out / "shards", scenarios)
-    config = load_config(None, [])
+    shards = _make_shards(out / "shards", max(8, round(scenarios * scale)))
+    steps = steps or max(1, round(DEMO_STEPS * scale))
+    config = load_config(None, ["train.preset=demo", f"train.steps={steps}"])
     ctx = RunContext(store=ArtifactStore(out / "artifacts"), config=config,
                      execution=Execution(workers=workers), input=str(shards))
-    manifests = {}
+    manifests: dict = {}
     with shared_clients():  # one Dask cluster for the whole chain
         for name, stage in STAGES.items():
-            manifest, hit = stage.run(ctx)
-            manifests[name] = manifest
-            print(f"{manifest.ref}: "
-                  f"{'cache hit' if hit else f'built in {manifest.wall_time_s:.1f} s'}")
+            results = (train_stage.run_variants(ctx) if name == train_stage.STAGE
+                       else [stage.run(ctx)])
+            for manifest, hit in results:
+                print(f"{manifest.ref}: "
+                      f"{'cache hit' if hit else f'built in {manifest.wall_time_s:.1f} s'}")
+            manifests[name] = results[-1][0]
+            if name == train_stage.STAGE:
+                manifests["train_all"] = [m for m, _ in results]
     figures = plot_store_samples(ctx.store, manifests["features"], out / "figures", n=6)
     print("\nsummary")
     for line in _summary(ctx, manifests, figures):

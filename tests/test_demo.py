@@ -6,12 +6,16 @@ from pipelines.cli import main
 
 
 def test_demo_runs_every_stage_and_summarises(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--scenarios", "48", "--workers", "1"]) == 0
+    assert main(["demo", "--out", str(tmp_path), "--scenarios", "48", "--steps", "30", "--workers", "1"]) == 0
     out = capsys.readouterr().out
-    for stage in ("curate@", "features@", "stats@", "pca@", "latents@"):
+    for stage in ("curate@", "features@", "stats@", "pca@", "latents@", "train@", "evaluate@"):
         assert stage in out
     assert "records read" in out and "samples written" in out and "of the variance" in out
     assert len(list((tmp_path / "figures").glob("sample_*.png"))) == 6
+    assert "## main" in out and "## sweep" in out and "## ablation" in out
+    assert "constant_velocity" in out and "bc_mlp" in out and "none (goal dropout)" in out
+    for figure in ("fanout.png", "sampler_sweep.png", "error_by_maneuver.png", "loss_curve.png"):
+        assert figure in out
     # a second run is all cache hits
-    assert main(["demo", "--out", str(tmp_path), "--scenarios", "48", "--workers", "1"]) == 0
-    assert capsys.readouterr().out.count("cache hit") == 5
+    assert main(["demo", "--out", str(tmp_path), "--scenarios", "48", "--steps", "30", "--workers", "1"]) == 0
+    assert capsys.readouterr().out.count("cache hit") == 5 + 3 + 1  # 3 models, 1 evaluation

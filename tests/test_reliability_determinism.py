@@ -1,4 +1,4 @@
-"""Determinism of the whole chain (`pipelines run all`: curate, features, stats, pca,
+"""Determinism of the whole chain (`pipelines run data`: curate, features, stats, pca,
 latents): identical fingerprints, counts and file bytes for two runs, for 1, 2 and 4
 LocalCluster workers, for an external `dask scheduler` with `dask worker` processes, and for
 different listings of the same shards (a folder or a glob, files created in another order,
@@ -19,7 +19,7 @@ CHAIN = ("curate", "features", "stats", "pca", "latents")
 
 
 def _run_all(art: Path, input_spec: str | Path, *execution: str) -> dict:
-    r = cli("run", "all", "--input", input_spec, "--artifacts", art, "--no-progress", *execution)
+    r = cli("run", "data", "--input", input_spec, "--artifacts", art, "--no-progress", *execution)
     assert r.rc == 0, r.err
     assert all(f"{stage}@" in r.out for stage in CHAIN)
     return chain_content(art, CHAIN)
@@ -45,7 +45,7 @@ def reference(data) -> dict:
 def test_two_runs_give_identical_bytes(data, reference):
     assert _run_all(data / "again", data / "in", "--workers", "1") == reference
     # and a third run in the same store is a cache hit for every stage
-    r = cli("run", "all", "--input", data / "in", "--artifacts", data / "again",
+    r = cli("run", "data", "--input", data / "in", "--artifacts", data / "again",
             "--no-progress", "--workers", "1")
     assert r.rc == 0 and r.out.count("cache hit") == len(CHAIN)
 

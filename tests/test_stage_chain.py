@@ -23,7 +23,7 @@ def chain(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("chain")
     generate_shards(root / "in" / "training", SyntheticConfig(num_scenarios=240, num_shards=3, seed=11))
     generate_shards(root / "in" / "validation", SyntheticConfig(num_scenarios=40, num_shards=1, seed=12))
-    assert main(["run", "all", "--input", str(root / "in"), "--artifacts", str(root / "art"),
+    assert main(["run", "data", "--input", str(root / "in"), "--artifacts", str(root / "art"),
                  "--workers", "2", "--no-progress"]) == 0
     return root / "art"
 
@@ -120,7 +120,7 @@ def test_pca_codec_matches_sklearn_and_latents_match_the_codec(chain):
 
 def test_rerun_is_all_cache_hits(chain, capsys):
     in_dir = chain.parent / "in"
-    assert main(["run", "all", "--input", str(in_dir), "--artifacts", str(chain), "--no-progress"]) == 0
+    assert main(["run", "data", "--input", str(in_dir), "--artifacts", str(chain), "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert out.count("cache hit") == 5
     assert main(["verify", "--artifacts", str(chain)]) == 0

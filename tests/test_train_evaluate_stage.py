@@ -1,0 +1,183 @@
+"""The train and evaluate stages through the command line: artifacts, cache hits, resume,
+metrics in metres against the stored ground truth, and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+import torch
+
+from features.dataset import load_split
+from models.baselines import constant_velocity_from_history
+from models.checkpoint import load_checkpoint
+from models.metrics import displacement_metrics
+from models.train import Trainer
+from pipelines.cli import main
+from womd_curation.synthetic import SyntheticConfig, generate_shards
+
+TRAIN = ["--set", "train.preset=demo", "--set", "train.steps=12",
+         "--set", "train.checkpoint_every=4", "--no-progress"]
+
+
+def _run(*args: str | Path) -> int:
+    return main([str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("train_eval")
+    generate_shards(root / "in" / "training", SyntheticConfig(num_scenarios=64, num_shards=2, seed=21))
+    generate_shards(root / "in" / "validation", SyntheticConfig(num_scenarios=24, num_shards=1, seed=22))
+    assert _run("run", "data", "--input", root / "in", "--artifacts", root / "art",
+                "--workers", "1", "--no-progress") == 0
+    return root
+
+
+@pytest.fixture(scope="module")
+def trained(data) -> Path:
+    art = data / "trained"
+    shutil.copytree(data / "art", art)
+    for over in (["train.model=diffusion", "train.goal=route"],
+                 ["train.model=diffusion", "train.goal=endpoint"],
+                 ["train.model=bc_mlp", "train.goal=route"]):
+        sets = [x for o in over for x in ("--set", o)]
+        assert _run("run", "train", "--artifacts", art, *TRAIN, *sets) == 0
+    return art
+
+
+def _only(art: Path, stage: str) -> list[Path]:
+    return sorted(p for p in (art / stage).iterdir() if not p.name.startswith("."))
+
+
+def _manifest(path: Path) -> dict:
+    return json.loads((path / "manifest.json").read_text())
+
+
+def test_train_artifact_files_counts_and_cache_hit(trained, capsys):
+    dirs = _only(trained, "train")
+    assert len(dirs) == 3
+    for d in dirs:
+        m = _manifest(d)
+        assert {"best.pt", "last.pt", "metrics.jsonl", "loss_curve.png"} <= set(m["files"])
+        assert m["config"]["preset"] == "demo" and m["config"]["train"]["steps"] == 12
+        assert set(m["inputs"]) == {"latents", "features", "pca"}
+        c = m["counts"]
+        assert c["steps"] == 12 and c["train_samples"] > 0 and c["val_samples"] > 0
+        lines = [json.loads(x) for x in (d / "metrics.jsonl").read_text().splitlines()]
+        assert lines[-1]["step"] == 12 and lines[-1]["val_loss"] == pytest.approx(
+            c["final_val_loss"])
+        assert all(np.isfinite(x["loss"]) for x in lines)
+        payload = load_checkpoint(d / "last.pt")
+        assert payload["step"] == 12 and "optimizer" in payload and "rng" in payload
+        assert payload["lineage"]["latents"] == m["inputs"]["latents"]
+    capsys.readouterr()
+    assert _run("run", "train", "--artifacts", trained, *TRAIN) == 0
+    assert "cache hit" in capsys.readouterr().out
+    assert _run("verify", "train", "--artifacts", trained) == 0
+
+
+def test_train_excludes_incomplete_futures_and_says_so(trained):
+    for d in _only(trained, "train"):
+        c = _manifest(d)["counts"]
+        latents = _manifest(_only(trained, "latents")[0])["counts"]["training"]
+        assert c["train_samples"] == latents["complete"]
+        assert c["excluded_incomplete"] == latents["samples"] - latents["complete"]
+
+
+def test_killed_training_resumes_to_the_same_curve(data, monkeypatch, capsys):
+    full, killed = data / "full", data / "killed"
+    for art in (full, killed):
+        shutil.copytree(data / "art", art)
+    assert _run("run", "train", "--artifacts", full, *TRAIN) == 0
+    original = Trainer._train_step
+
+    def dying(self, step):
+        if step == 6:
+            raise KeyboardInterrupt
+        return original(self, step)
+
+    monkeypatch.setattr(Trainer, "_train_step", dying)
+    assert _run("run", "train", "--artifacts", killed, *TRAIN) == 130
+    assert not [p for p in (killed / "train").iterdir() if not p.name.startswith(".")]
+    monkeypatch.setattr(Trainer, "_train_step", original)
+    assert _run("run", "train", "--artifacts", killed, *TRAIN) == 0
+    (a,), (b,) = _only(full, "train"), _only(killed, "train")
+    assert a.name == b.name
+    assert _manifest(b)["counts"]["resumed_from_step"] == 4
+    curve = [(r["step"], r["loss"], r.get("val_loss"))
+             for r in map(json.loads, (a / "metrics.jsonl").read_text().splitlines())]
+    resumed = [(r["step"], r["loss"], r.get("val_loss"))
+               for r in map(json.loads, (b / "metrics.jsonl").read_text().splitlines())]
+    assert resumed == curve
+    wa, wb = load_checkpoint(a / "best.pt")["model"], load_checkpoint(b / "best.pt")["model"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_evaluate_scores_in_metres_against_the_stored_future(trained, capsys):
+    assert _run("run", "evaluate", "--artifacts", trained, "--set", "train.preset=demo",
+                "--set", "evaluate.sweep_steps=[2, 5]", "--set", "evaluate.num_steps=5",
+                "--no-progress") == 0
+    (d,) = _only(trained, "evaluate")
+    m = _manifest(d)
+    assert {"results.parquet", "summary.json", "tables.md", "fanout.png",
+            "sampler_sweep.png", "error_by_maneuver.png"} <= set(m["files"])
+    results = pl.read_parquet(d / "results.parquet")
+    n = m["counts"]["samples"]
+    assert results.height == n * m["counts"]["runs"] * 2  # K = 20 and K = 6
+    assert set(results["k"].unique()) == {6, 20}
+    feats = _only(trained, "features")[0] / "samples.zarr" / "validation"
+    arrays = load_split(feats, ["ego_history", "future", "future_valid"])
+    cv = results.filter((pl.col("method") == "constant_velocity") & (pl.col("k") == 20))
+    expected = displacement_metrics(constant_velocity_from_history(arrays["ego_history"])[:, None],
+                                    arrays["future"], arrays["future_valid"])
+    np.testing.assert_allclose(cv["min_ade"].to_numpy(), expected["min_ade"], rtol=1e-9)
+    np.testing.assert_allclose(cv["min_fde"].to_numpy(), expected["min_fde"], rtol=1e-9)
+    diffusion = results.filter(pl.col("method") == "diffusion")
+    assert set(diffusion["goal"].unique()) == {"route", "endpoint", "none (goal dropout)",
+                                               "none (zeroed embedding)"}
+    assert sorted(diffusion["num_steps"].unique()) == [2, 5]
+    k20 = diffusion.filter(pl.col("k") == 20).group_by("goal", "num_steps").agg(
+        pl.col("min_ade").mean())
+    k6 = diffusion.filter(pl.col("k") == 6).group_by("goal", "num_steps").agg(
+        pl.col("min_ade").mean())
+    both = k20.join(k6, on=["goal", "num_steps"], suffix="_6")
+    assert (both["min_ade"] <= both["min_ade_6"] + 1e-12).all()  # more samples, lower min
+    summary = json.loads((d / "summary.json").read_text())
+    assert set(summary["experiments"]) == {"main", "sweep", "ablation"}
+    capsys.readouterr()
+    assert _run("run", "evaluate", "--artifacts", trained, "--set", "train.preset=demo",
+                "--set", "evaluate.sweep_steps=[2, 5]", "--set", "evaluate.num_steps=5") == 0
+    assert "cache hit" in capsys.readouterr().out
+
+
+def test_evaluate_refuses_a_missing_model_and_the_testing_split(data, trained, capsys):
+    assert _run("run", "evaluate", "--artifacts", data / "art", "--set", "train.preset=demo",
+                "--set", "evaluate.experiment=main") == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no trained" in err and "pipelines run train" in err
+    assert _run("run", "evaluate", "--artifacts", trained, "--set", "train.preset=demo",
+                "--set", "evaluate.split=testing") == 1
+    assert "testing" in capsys.readouterr().err
+    assert _run("run", "evaluate", "--artifacts", trained, "--set", "evaluate.k_womd=30") == 2
+
+
+def test_train_one_line_errors(data, tmp_path, capsys):
+    only_features = tmp_path / "features_only"
+    shutil.copytree(data / "art", only_features)
+    for stage in ("stats", "pca", "latents"):
+        shutil.rmtree(only_features / stage)
+    assert _run("run", "train", "--artifacts", only_features, *TRAIN) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "latents" in err
+    fp = _only(data / "art", "features")[0].name
+    assert _run("run", "train", "--artifacts", only_features, "--from", f"features@{fp}",
+                *TRAIN) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "has no latents artifact" in err
+    assert _run("run", "train", "--artifacts", data / "art", "--set", "train.goal=left") == 2
+    assert _run("run", "train", "--artifacts", data / "art", "--set", "train.model=gpt") == 2
