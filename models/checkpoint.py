@@ -64,11 +64,11 @@ def check_matches(payload: dict[str, Any], path: str | os.PathLike, model: Model
                   train: TrainConfig | None = None) -> None:
     """CheckpointError naming the first differing key when the checkpoint's configuration
     is not `model` (and `train`)."""
-    pairs = [("model_config", model.to_dict())]
+    pairs = [("model_config", model.to_dict(), ModelConfig().to_dict())]
     if train is not None:
-        pairs.append(("train_config", train.to_dict()))
-    for section, expected in pairs:
-        stored = payload.get(section, {})
+        pairs.append(("train_config", train.to_dict(), TrainConfig().to_dict()))
+    for section, expected, defaults in pairs:
+        stored = {**defaults, **payload.get(section, {})}  # keys added later: defaults
         for key in sorted(set(expected) | set(stored)):
             if stored.get(key) != expected.get(key):
                 raise CheckpointError(
@@ -93,5 +93,5 @@ def restore_model(payload: dict[str, Any], device: torch.device | str = "cpu"
     config = ModelConfig.from_dict(payload["model_config"])
     model = build_model(config, InputShapes(**payload["shapes"]))
     model.load_state_dict(payload["model"])
-    codec = TorchTrajectoryCodec.from_state_dict(payload["codec"])
+    codec = TorchTrajectoryCodec.from_state_dict(payload["codec"], dtype=torch.float64)
     return model.to(device).eval(), codec.to(device)

@@ -94,6 +94,9 @@ class TrainConfig:
         val_samples: validation samples in the fixed validation set (0 = the whole split).
         log_every: steps between metric lines.
         seed: model initialisation, data order, noise, dropout.
+        precision: "fp32", or "bf16" (forward and loss under torch.autocast with bfloat16:
+            about 2x faster on CPUs with AMX / AVX512-BF16 and on recent GPUs; slower where
+            bfloat16 is emulated).
     """
 
     steps: int = 300_000
@@ -108,6 +111,11 @@ class TrainConfig:
     val_samples: int = 2048
     log_every: int = 100
     seed: int = 0
+    precision: str = "fp32"
+
+    def __post_init__(self) -> None:
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -84,8 +84,7 @@ class BatchOrder:
         chunk = data.map_chunk_rows
         self.chunk_of = data.rows // chunk                        # (n,) chunk of each row
         self.num_chunks = int(self.chunk_of.max()) + 1
-        self.buffer_chunks = self.num_chunks if data.map_in_memory is not None \
-            else max(1, buffer_chunks)
+        self.buffer_chunks = max(1, buffer_chunks)  # the same order in memory or streamed
         self.steps_per_epoch = self.n // self.batch_size
         self._epoch: tuple[int, np.ndarray] | None = None
 

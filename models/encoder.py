@@ -5,7 +5,8 @@
     map         (B, P, K, 17) -> MLP per polyline      -> P tokens   (masked by map_valid)
     goal        (B, G, 2)     -> MLP over its points   -> 1 token    (or the "no goal" token)
     + a learned type embedding per entity kind, a learned [CLS] token in front
-    -> nn.TransformerEncoder (pre-norm) with key-padding masks -> the [CLS] output
+    -> a pre-norm transformer encoder (models.transformer) with key-padding masks
+    -> the [CLS] output
 
 Traffic lights reach the encoder through the map polylines' signal channels (has_signal,
 stop / caution / go, raw state at the current step). Every input is standardised with
@@ -24,6 +25,7 @@ from torch import Tensor, nn
 
 from models.config import ModelConfig
 from models.inputs import NORMALISED
+from models.transformer import TransformerEncoder
 
 EGO, AGENT, MAP, GOAL = range(4)
 GOAL_MODES = ("use", "drop", "zero")
@@ -65,12 +67,8 @@ class StateEncoder(nn.Module):
         self.cls = nn.Parameter(torch.zeros(d))
         nn.init.normal_(self.no_goal, std=0.02)
         nn.init.normal_(self.cls, std=0.02)
-        layer = nn.TransformerEncoderLayer(d, config.num_heads, config.ff_dim, config.dropout,
-                                           activation="gelu", batch_first=True,
-                                           norm_first=True)
-        self.transformer = nn.TransformerEncoder(layer, config.num_layers,
-                                                 norm=nn.LayerNorm(d),
-                                                 enable_nested_tensor=False)
+        self.transformer = TransformerEncoder(d, config.num_heads, config.ff_dim,
+                                              config.num_layers, config.dropout)
         channels = {"ego_history": ego_channels, "agents": agent_channels,
                     "map": map_channels, "goal": 2}
         for name in NORMALISED:
@@ -122,7 +120,7 @@ class StateEncoder(nn.Module):
         ], dim=1)
         always = torch.ones(b, 2, dtype=torch.bool, device=tokens.device)
         valid = torch.cat([always, agents_valid.bool(), map_valid.bool(), always[:, :1]], 1)
-        out = self.transformer(tokens, src_key_padding_mask=~valid)
+        out = self.transformer(tokens, ~valid)
         return out[:, 0]
 
     def _goal_token(self, batch: Mapping[str, Tensor], goal_mode: str,

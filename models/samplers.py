@@ -86,12 +86,15 @@ class DDIMSampler(_Sampler):
         self.config = config
         self.set_timesteps(self.num_train_timesteps)
 
-    def set_timesteps(self, num_inference_steps: int) -> None:
-        t, n = self.num_train_timesteps, int(num_inference_steps)
+    def set_timesteps(self, num_inference_steps: int | None = None) -> None:
+        """N evenly spaced timesteps (None: all T)."""
+        t = self.num_train_timesteps
+        n = t if num_inference_steps is None else int(num_inference_steps)
         if not 1 <= n <= t:
             raise ValueError(f"num_inference_steps must be in [1, {t}], got {n}")
         if self.config.timestep_spacing == "trailing":
-            steps = np.round(np.arange(t, 0, -t / n)).astype(np.int64) - 1
+            # [:n]: with a float step, arange can return an (n+1)-th value near 0
+            steps = np.round(np.arange(t, 0, -t / n)[:n]).astype(np.int64) - 1
         else:
             steps = (np.arange(n) * (t // n))[::-1]
         self._set(steps)

@@ -119,7 +119,9 @@ class Trainer:
         drop = None
         if self.mcfg.goal != "none" and self.mcfg.goal_dropout > 0:
             drop = torch.rand(b, device=self.device) < self.mcfg.goal_dropout
-        loss = self._loss(scene, target, drop)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16,
+                            enabled=self.cfg.precision == "bf16"):
+            loss = self._loss(scene, target, drop)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip_norm)

@@ -67,6 +67,7 @@ CONSTRAINTS: dict[str, dict[str, Any]] = {
     "train.batch_size": {"min": 0},
     "train.checkpoint_every": {"min": 0},
     "train.device": {"choices": ("auto", "cpu", "cuda")},
+    "train.precision": {"choices": ("fp32", "bf16")},
     "evaluate.experiment": {"choices": ("main", "sweep", "ablation", "all")},
     "evaluate.split": {"min_len": 1},
     "evaluate.train_preset": {"choices": ("train", "paper", "demo")},

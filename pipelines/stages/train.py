@@ -54,7 +54,8 @@ def resolve_config(section: dict[str, Any]) -> dict[str, Any]:
                           section["goal_dropout"])
     overrides = {k: section[k] for k in ("steps", "batch_size", "checkpoint_every")
                  if section[k] > 0}
-    train = TrainConfig.from_dict({**train.to_dict(), **overrides, "seed": section["seed"]})
+    train = TrainConfig.from_dict({**train.to_dict(), **overrides, "seed": section["seed"],
+                                   "precision": section["precision"]})
     if train.val_every > train.steps:
         train = TrainConfig.from_dict({**train.to_dict(), "val_every": train.steps})
     return {"preset": section["preset"], "model": model.to_dict(), "train": train.to_dict(),
