@@ -66,9 +66,20 @@ def load_split_data(group: zarr.Group, z_norm: np.ndarray, select: np.ndarray,
     nbytes = len(rows) * p * int(np.prod(m.shape[2:])) * m.dtype.itemsize
     in_memory = None
     if nbytes <= memory_limit_bytes:
-        in_memory = (np.asarray(m[:, :p])[rows], np.asarray(group["map_valid"][:, :p])[rows])
+        in_memory = (_gather(m, rows, p), _gather(group["map_valid"], rows, p))
     return SplitData(small, np.asarray(z_norm, np.float32)[rows], rows, group, in_memory,
                      num_map_polylines)
+
+
+def _gather(array: zarr.Array, rows: np.ndarray, p: int) -> np.ndarray:
+    """array[rows, :p], read one store chunk at a time (peak memory: the result + a chunk)."""
+    out = np.empty((len(rows), p, *array.shape[2:]), array.dtype)
+    step = int(array.chunks[0])
+    for start in range(0, int(array.shape[0]), step):
+        lo, hi = np.searchsorted(rows, [start, start + step])
+        if hi > lo:
+            out[lo:hi] = np.asarray(array[start:start + step, :p])[rows[lo:hi] - start]
+    return out
 
 
 class BatchOrder:
