@@ -27,13 +27,21 @@ PAPER = {
     "stats": {"fit_split": "training", "robust_quantile": 0.0},
     "pca": {"n_components": 16, "whiten": True, "chunk_size": 65536},
     "latents": {},
+    "train": {"preset": "paper", "model": "diffusion", "goal": "route", "goal_dropout": 0.1,
+              "steps": 0, "batch_size": 0, "checkpoint_every": 0, "seed": 0,
+              "precision": "fp32", "complete_only": True, "device": "auto"},
+    "evaluate": {"experiment": "all", "split": "validation", "train_preset": "train", "k": 20,
+                 "k_womd": 6, "sampler": "ddim", "num_steps": 100,
+                 "sweep_steps": [10, 20, 50, 100, 200], "eta": 0.0, "clip_sample": True,
+                 "seed": 0, "batch_scenes": 64, "max_samples": 0, "fanout_scenes": 3},
 }
 
 
 def test_packaged_defaults_reproduce_the_paper():
     assert load_config(None, []) == PAPER
     assert defaults() == PAPER
-    assert cfgmod.stages() == ["run", "curate", "features", "stats", "pca", "latents"]
+    assert cfgmod.stages() == ["run", "curate", "features", "stats", "pca", "latents", "train",
+                               "evaluate"]
     for stage in PAPER:
         for key, value in PAPER[stage].items():
             assert type(load_config()[stage][key]) is type(value), f"{stage}.{key}"
@@ -123,9 +131,12 @@ BAD = [
     (["latents.batch=1"],
      "latents.batch: unknown key; [latents] takes no parameters (from --set latents.batch=1)"),
     (["curat.ego=sdc"], "curat: unknown stage; did you mean curate? (from --set curat.ego=sdc)"),
+    (["optim.lr=1"],
+     "optim: unknown stage; known stages: run, curate, features, stats, pca, latents, train, "
+     "evaluate (from --set optim.lr=1)"),
     (["train.lr=1"],
-     "train: unknown stage; known stages: run, curate, features, stats, pca, latents "
-     "(from --set train.lr=1)"),
+     "train.lr: unknown key; known keys: preset, model, goal, goal_dropout, steps, batch_size, "
+     "checkpoint_every, seed, precision, complete_only, device (from --set train.lr=1)"),
     (["curate.min_displacement_m=abc"],
      "curate.min_displacement_m: expected a float, got string 'abc' "
      "(from --set curate.min_displacement_m=abc)"),

@@ -106,9 +106,6 @@ def _load_arrays(ctx: RunContext, features: Manifest, split: str, limit: int
     names = samples.splits(ctx.store, features)
     if split not in names:
         raise StageError(f"{features.ref} has no {split!r} split (it has {names})")
-    if split == "testing":
-        raise StageError(f"evaluate needs ground-truth futures; WOMD's testing split has none: "
-                         f"use evaluate.split = \"validation\"")
     arrays = load_split(samples.store_path(ctx.store, features) / split, EVAL_ARRAYS)
     if limit > 0:
         arrays = {k: v[:limit] for k, v in arrays.items()}
@@ -124,6 +121,9 @@ def _load_arrays(ctx: RunContext, features: Manifest, split: str, limit: int
 
 def run(ctx: RunContext) -> tuple[Manifest, bool]:
     config = ctx.section(STAGE)
+    if config["split"] == "testing":
+        raise StageError("evaluate needs ground-truth futures; WOMD's testing split has none: "
+                         "use evaluate.split = \"validation\"")
     latents = ctx.upstream_manifest(latents_stage.STAGE)
     features = ctx.store.resolve(f"{samples.FEATURES_STAGE}@"
                                  f"{latents.inputs[samples.FEATURES_STAGE]}")

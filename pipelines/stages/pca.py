@@ -3,6 +3,7 @@ latent min/max, the trajectory codec, and the latent-space analysis (table + fig
 
 from __future__ import annotations
 
+import numpy as np
 import polars as pl
 
 from latent.analysis import DEFAULT_KS, format_table, records_to_columns, \
@@ -48,10 +49,19 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
         counts = {"n_components": basis.n_components, "fit_samples": basis.n_samples,
                   "variance_kept": basis.cumulative_explained_variance_ratio(basis.n_components)}
         ks = [k for k in DEFAULT_KS if k <= basis.n_features]
-        tables = []
+        tables, skipped = [], []
         for split in samples.splits(ctx.store, features):
+            split_group = samples.open_split(ctx.store, features, split)
+            if not _has_complete_future(split_group, chunk):
+                # Nothing to analyse: WOMD's testing split has no future at all, and a tiny
+                # split may have no sample with all 80 steps valid.
+                skipped.append(split)
+                (writer.out_dir / f"analysis_{split}.md").write_text(
+                    f"No sample of {split!r} has all {basis.n_features // 2} future steps "
+                    f"valid: nothing to analyse.\n")
+                continue
             records = reconstruction_table_from_chunks(
-                samples.iter_futures(samples.open_split(ctx.store, features, split), chunk),
+                samples.iter_futures(split_group, chunk),
                 iso, basis, ks, complete_only=True)
             tables.append(pl.DataFrame(records_to_columns(records)).with_columns(
                 pl.lit(split).alias("split")))
@@ -65,9 +75,18 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
                 plot_reconstruction(records, writer.out_dir / "reconstruction.png",
                                     mark_k=basis.n_components)
         pl.concat(tables).write_parquet(writer.out_dir / ANALYSIS_FILE)
+        if skipped:
+            counts["analysis_skipped_splits"] = skipped
         future = group["future"][: min(group["future"].shape[0], 4096)]
         valid = group["future_valid"][: future.shape[0]]
         plot_latent_anatomy(codec, future, writer.out_dir / "latent_anatomy.png", valid)
         return counts
 
     return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
+
+
+def _has_complete_future(group, rows: int) -> bool:
+    """Whether any sample of the split has all its future steps valid (read in chunks)."""
+    valid = group["future_valid"]
+    return any(bool(np.asarray(valid[start:start + rows]).all(axis=1).any())
+               for start in range(0, valid.shape[0], rows))
