@@ -27,6 +27,8 @@ bench: install
 	$(PY) benchmarks/bench_read_decode.py
 	$(PY) benchmarks/bench_stages.py
 	$(PY) benchmarks/bench_latent.py
+	$(PY) benchmarks/bench_models.py
+	$(PY) benchmarks/bench_transformer.py
 
 # Regenerate the committed protobuf module from womd_curation/proto/scenario.proto.
 # grpcio-tools 1.64 emits gencode for protobuf 5.26, which every runtime >= 5.26.1 accepts.

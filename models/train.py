@@ -228,9 +228,10 @@ class Trainer:
         per_step = elapsed / max(s - done_at_t0, 1)
         eta = per_step * (self.cfg.steps - s)
         val = record.get("val_loss")
-        log.info("train %s/%s [%s]: step %d/%d loss %.4f%s lr %.2e %.0f samples/s ETA %s",
-                 self.mcfg.model, self.mcfg.goal, self.preset, s, self.cfg.steps,
-                 record["loss"], "" if val is None else f" val {val:.4f}", record["lr"],
+        log.info("train %s/%s [%s]: step %d/%d loss %.4f%s lr %.2e %.1f steps/s "
+                 "(%.0f samples/s) ETA %s", self.mcfg.model, self.mcfg.goal, self.preset, s,
+                 self.cfg.steps, record["loss"], "" if val is None else f" val {val:.4f}",
+                 record["lr"], record["samples_per_s"] / self.order.batch_size,
                  record["samples_per_s"], _duration(eta))
 
 

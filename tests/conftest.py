@@ -23,3 +23,15 @@ def real_record_bytes(real_sample_path: Path) -> bytes:
 
     (record,) = list(read_records(real_sample_path))
     return record.data
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Tiny tensors: one intra-op thread is several times faster than two on a busy 2-core
+    machine, and keeps float reductions in one order."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -30,14 +30,7 @@ A, P, K = 5, 6, 4          # agents, map polylines, points per polyline
 SHAPES = InputShapes(map_points=K)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Tiny tensors: one intra-op thread is several times faster than two on a busy 2-core
-    # machine, and keeps float reductions in one order.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def store_arrays(n: int, seed: int = 0) -> dict[str, np.ndarray]:

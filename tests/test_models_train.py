@@ -32,12 +32,7 @@ SHAPES = InputShapes(map_points=K)
 ISO = (-150.0, 190.0)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def store_arrays(n: int, seed: int = 0) -> dict[str, np.ndarray]:

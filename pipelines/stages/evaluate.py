@@ -153,13 +153,14 @@ def _predictor(run: RunSpec, loaded: dict[str, Any], config: dict[str, Any]) -> 
                              run.goal_mode)
 
 
-def _load_models(ctx: RunContext, models: dict[str, Manifest]) -> dict[str, Any]:
+def _load_models(ctx: RunContext, models: dict[str, Manifest], device: torch.device
+                 ) -> dict[str, Any]:
     loaded = {}
     for variant, m in models.items():
         path = ctx.store.path(train.STAGE, m.fingerprint) / "best.pt"
         try:
             payload = load_checkpoint(path)
-            model, codec = restore_model(payload)
+            model, codec = restore_model(payload, device)
         except (CheckpointError, KeyError, RuntimeError) as e:
             raise StageError(f"{m.ref}: {e}") from None
         loaded[variant] = (model, codec)
@@ -179,7 +180,8 @@ def _evaluate(ctx: RunContext, out: Path, config: dict[str, Any], features: Mani
               plan: dict[str, list[RunSpec]], models: dict[str, Manifest]) -> dict:
     torch.manual_seed(config["seed"])
     arrays, index = _load_arrays(ctx, features, config["split"], config["max_samples"])
-    loaded = _load_models(ctx, models)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    loaded = _load_models(ctx, models, device)
     ks = sorted({config["k"], config["k_womd"]}, reverse=True)
     fan_pos = _fanout_positions(index, config["fanout_scenes"])
     runs = {r.key: r for rs in plan.values() for r in rs}
@@ -190,7 +192,7 @@ def _evaluate(ctx: RunContext, out: Path, config: dict[str, Any], features: Mani
         goal = variant_cfg.get("goal", "route")
         p = variant_cfg.get("num_map_polylines", 0)
         metrics, times, keep = evaluate(_predictor(r, loaded, config), arrays, goal, p, ks,
-                                        config["batch_scenes"], keep=fan_pos)
+                                        config["batch_scenes"], device, keep=fan_pos)
         kept[key] = keep
         for k in ks:
             frame = index.select("sample_id", "sample_index", "maneuver").with_columns(
