@@ -25,6 +25,22 @@ from torch import Tensor, nn
 _INT64_MIN, _INT64_MAX = -2 ** 63, 2 ** 63 - 1
 
 
+class _MaskScale(torch.autograd.Function):
+    """x with the `drop` entries zeroed, times `scale`; the same for the gradient. One new
+    tensor per direction (the zeroing and the scaling run in place on it)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, drop: Tensor, scale: float) -> Tensor:
+        ctx.save_for_backward(drop)
+        ctx.scale = scale
+        return x.masked_fill(drop, 0.0).mul_(scale)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
+        (drop,) = ctx.saved_tensors
+        return grad.masked_fill(drop, 0.0).mul_(ctx.scale), None, None
+
+
 def fast_dropout(x: Tensor, p: float, training: bool) -> Tensor:
     """Inverted dropout with probability p (as F.dropout), from 16-bit random draws."""
     if not training or p == 0.0:
@@ -33,8 +49,8 @@ def fast_dropout(x: Tensor, p: float, training: bool) -> Tensor:
     words = torch.randint(_INT64_MIN, _INT64_MAX, ((n + 3) // 4,), dtype=torch.int64,
                           device=x.device)
     bits = words.view(torch.int16)[:n].view(x.shape)
-    keep = bits >= int(round(p * 65536)) - 32768
-    return torch.where(keep, x * (1.0 / (1.0 - p)), 0.0)
+    drop = bits < int(round(p * 65536)) - 32768
+    return _MaskScale.apply(x, drop, 1.0 / (1.0 - p))
 
 
 class SelfAttention(nn.Module):
