@@ -181,3 +181,16 @@ def test_train_one_line_errors(data, tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "has no latents artifact" in err
     assert _run("run", "train", "--artifacts", data / "art", "--set", "train.goal=left") == 2
     assert _run("run", "train", "--artifacts", data / "art", "--set", "train.model=gpt") == 2
+
+
+def test_evaluate_with_ddpm_runs_all_timesteps(trained, tmp_path):
+    art = tmp_path / "art"
+    shutil.copytree(trained, art)
+    assert _run("run", "evaluate", "--artifacts", art, "--set", "train.preset=demo",
+                "--set", "evaluate.experiment=main", "--set", "evaluate.sampler=ddpm",
+                "--set", "evaluate.max_samples=4", "--no-progress") == 0
+    (d,) = [p for p in _only(art, "evaluate")
+            if _manifest(p)["config"]["sampler"] == "ddpm"]
+    diffusion = pl.read_parquet(d / "results.parquet").filter(pl.col("method") == "diffusion")
+    assert diffusion.height == 4 * 2 and set(diffusion["num_steps"]) == {500}
+    assert set(diffusion["sampler"]) == {"ddpm"} and diffusion["min_ade"].is_finite().all()

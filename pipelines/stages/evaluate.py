@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -70,7 +70,7 @@ def check_config(section: dict[str, Any]) -> None:
 
 def experiments(config: dict[str, Any]) -> dict[str, list[RunSpec]]:
     s = config["sampler"]
-    n = config["num_steps"] if s == "ddim" else 0  # 0: DDPM runs all T steps
+    n = config["num_steps"] if s == "ddim" else 0  # DDPM: all T steps, set in run()
     route = RunSpec("diffusion", "diffusion_route", "route", "use", s, n)
     plan = {
         "main": [RunSpec("constant_velocity", None, "none", "use", "-", 0),
@@ -132,6 +132,8 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
               else config["train_preset"])
     variants = sorted({r.variant for runs in plan.values() for r in runs if r.variant})
     models = {v: find_model(ctx.store, latents, v, preset) for v in variants}
+    plan = {name: [replace(r, num_steps=models[r.variant].config["model"]["num_train_timesteps"])
+                   if r.sampler == "ddpm" else r for r in runs] for name, runs in plan.items()}
     inputs = {latents_stage.STAGE: latents.fingerprint,
               samples.FEATURES_STAGE: features.fingerprint,
               **{f"{train.STAGE}.{v}": m.fingerprint for v, m in models.items()}}
@@ -149,7 +151,7 @@ def _predictor(run: RunSpec, loaded: dict[str, Any], config: dict[str, Any]) -> 
     if run.method == "bc_mlp":
         return bc_predict(model, run.goal_mode)
     planner = Planner(model, codec, run.sampler, config["eta"], config["clip_sample"])
-    return diffusion_predict(planner, config["k"], run.num_steps or None, config["seed"],
+    return diffusion_predict(planner, config["k"], run.num_steps, config["seed"],
                              run.goal_mode)
 
 
