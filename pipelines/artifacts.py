@@ -261,9 +261,12 @@ class Manifest:
         return hashlib.sha256(canonical_json(self.files).encode()).hexdigest()
 
     def input_refs(self) -> dict[str, str]:
-        """The inputs that are artifacts: ``{stage: fingerprint}``."""
+        """The inputs that are artifacts: ``{key: fingerprint}``; a key is the input's stage,
+        or ``stage.role`` where a stage consumes several artifacts of one stage (evaluate:
+        ``train.diffusion_route`` ...)."""
         return {k: v for k, v in self.inputs.items()
-                if _STAGE_RE.match(k) and isinstance(v, str) and _FP_RE.match(v)}
+                if _STAGE_RE.match(k.split(".", 1)[0]) and isinstance(v, str)
+                and _FP_RE.match(v)}
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -587,7 +590,8 @@ class ArtifactStore:
         seen: set[tuple[str, str]] = set()
 
         def visit(m: Manifest) -> None:
-            for stage, fp in sorted(m.input_refs().items()):
+            for key, fp in sorted(m.input_refs().items()):
+                stage = key.split(".", 1)[0]
                 if (stage, fp) in seen:
                     continue
                 seen.add((stage, fp))

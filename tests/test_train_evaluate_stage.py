@@ -150,6 +150,10 @@ def test_evaluate_scores_in_metres_against_the_stored_future(trained, capsys):
     summary = json.loads((d / "summary.json").read_text())
     assert set(summary["experiments"]) == {"main", "sweep", "ablation"}
     capsys.readouterr()
+    assert _run("show", "evaluate", "--artifacts", trained) == 0
+    lineage = [line.strip() for line in capsys.readouterr().out.splitlines() if "<-" in line]
+    for t in _only(trained, "train"):
+        assert f"<- train@{t.name}" in lineage       # every model evaluated is in its lineage
     assert _run("run", "evaluate", "--artifacts", trained, "--set", "train.preset=demo",
                 "--set", "evaluate.sweep_steps=[2, 5]", "--set", "evaluate.num_steps=5") == 0
     assert "cache hit" in capsys.readouterr().out
