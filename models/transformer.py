@@ -8,10 +8,10 @@ tokens are masked out of the keys, so they cannot change any valid token's outpu
 
 Why not nn.TransformerEncoder: on CPU its dropout draws one Bernoulli sample per element
 from the Mersenne twister, which cost about a third of a training step at batch 256; this
-encoder's forward + backward is 1.3-1.45x faster (benchmarks/bench_transformer.py). :func:`fast_dropout` draws 16 random bits per element
-(four per 64-bit draw) and keeps an element when they are at or above round(p 2^16): the same
-distribution up to p's rounding to 1/65536, from the same seeded torch generator, so runs
-stay reproducible and resumable.
+encoder's forward + backward is 1.3-1.45x faster (benchmarks/bench_transformer.py).
+:func:`fast_dropout` draws 16 random bits per element (four per 64-bit draw) and drops an
+element when they are below round(p 2^16): the same distribution up to p's rounding to
+1/65536, from the same seeded torch generator, so runs stay reproducible and resumable.
 """
 
 from __future__ import annotations
