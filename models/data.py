@@ -66,13 +66,14 @@ def load_split_data(group: zarr.Group, z_norm: np.ndarray, select: np.ndarray,
     nbytes = len(rows) * p * int(np.prod(m.shape[2:])) * m.dtype.itemsize
     in_memory = None
     if nbytes <= memory_limit_bytes:
-        in_memory = (_gather(m, rows, p), _gather(group["map_valid"], rows, p))
+        in_memory = (gather_rows(m, rows, p), gather_rows(group["map_valid"], rows, p))
     return SplitData(small, np.asarray(z_norm, np.float32)[rows], rows, group, in_memory,
                      num_map_polylines)
 
 
-def _gather(array: zarr.Array, rows: np.ndarray, p: int) -> np.ndarray:
-    """array[rows, :p], read one store chunk at a time (peak memory: the result + a chunk)."""
+def gather_rows(array: zarr.Array, rows: np.ndarray, p: int) -> np.ndarray:
+    """array[rows, :p] for sorted `rows`, read one store chunk at a time (peak memory: the
+    result + a chunk)."""
     out = np.empty((len(rows), p, *array.shape[2:]), array.dtype)
     step = int(array.chunks[0])
     for start in range(0, int(array.shape[0]), step):

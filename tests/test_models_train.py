@@ -19,7 +19,8 @@ from latent.synthetic import smooth_trajectories, truncated_valid
 from models.checkpoint import (CheckpointError, check_matches, load_checkpoint, model_payload,
                                restore_model, save_checkpoint)
 from models.config import ModelConfig, TrainConfig
-from models.data import SMALL_ARRAYS, BatchOrder, MapReader, batch_arrays, load_split_data
+from models.data import (SMALL_ARRAYS, BatchOrder, MapReader, batch_arrays, gather_rows,
+                         load_split_data)
 from models.inputs import input_statistics, scene_batch
 from models.networks import BCMLP, InputShapes, LatentDiffusion, build_model
 from models.planner import Planner
@@ -418,3 +419,10 @@ def test_batch_order_is_the_same_in_memory_and_streamed(store):
                                                                     buffer_chunks=2)
     for step in range(3 * a.steps_per_epoch):
         assert a.batch(step).tolist() == b.batch(step).tolist()
+
+
+def test_gather_rows_reads_chunk_by_chunk_the_same_rows(store):
+    rows = np.array([0, 1, 5, 9, 10, 11, 29])
+    for name in ("map", "map_valid"):
+        expected = np.asarray(store.group[name][:, :3])[rows]
+        np.testing.assert_array_equal(gather_rows(store.group[name], rows, 3), expected)

@@ -25,7 +25,7 @@ import zarr
 from latent.codec import TrajectoryCodec
 from models.checkpoint import CheckpointError
 from models.config import ModelConfig, TrainConfig, preset
-from models.data import load_split_data
+from models.data import gather_rows, load_split_data
 from models.inputs import input_statistics
 from models.networks import InputShapes, build_model, parameter_count
 from models.train import BEST, LATEST, Trainer
@@ -140,8 +140,8 @@ def _stats_arrays(data) -> dict[str, np.ndarray]:
     else:
         p = data.num_map_polylines or data.map_group["map"].shape[1]
         rows = data.rows[:n]
-        arrays["map"] = np.asarray(data.map_group["map"][:, :p])[rows]
-        arrays["map_valid"] = np.asarray(data.map_group["map_valid"][:, :p])[rows]
+        arrays["map"] = gather_rows(data.map_group["map"], rows, p)
+        arrays["map_valid"] = gather_rows(data.map_group["map_valid"], rows, p)
     return arrays
 
 
