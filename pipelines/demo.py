@@ -9,6 +9,7 @@ training steps.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from pipelines.artifacts import ArtifactStore
@@ -17,6 +18,7 @@ from pipelines.execution import Execution, shared_clients
 from pipelines.plots import plot_store_samples
 from pipelines.stages import STAGES
 from pipelines.stages import train as train_stage
+from pipelines.stages.evaluate import experiment_tables
 from pipelines.stages.base import RunContext
 from womd_curation.synthetic import SyntheticConfig, generate_shards
 
@@ -79,21 +81,10 @@ def _summary(ctx: RunContext, manifests: dict, figures: list[Path]) -> list[str]
         lines.append(f"evaluate  {e.counts['samples']} {e.counts['split']} samples, "
                      f"{e.counts['runs']} runs; per-sample results {root / 'results.parquet'}")
         lines += ["          figures: " + ", ".join(str(root / f) for f in e.counts["figures"])]
-        lines += ["", *_tables_k(root / "tables.md", e.config["k"])]
+        summary = json.loads((root / "summary.json").read_text())  # K = 6 rows: tables.md
+        lines += ["", experiment_tables(summary["experiments"], summary["runs"],
+                                        [e.config["k"]])]
     return lines
-
-
-def _tables_k(path: Path, k: int) -> list[str]:
-    """The K = k rows of every table in tables.md (the K = 6 rows stay in the file)."""
-    out = []
-    for line in path.read_text().splitlines():
-        cells = [c.strip() for c in line.strip("|").split("|")]
-        if line.startswith("## minADE by maneuver"):
-            break
-        if line.startswith("|") and len(cells) > 4 and cells[4].isdigit() and int(cells[4]) != k:
-            continue
-        out.append(line)
-    return out
 
 
 def run_demo(out: Path, scenarios: int = 2000, workers: int = 2, scale: float = 1.0,

@@ -33,6 +33,7 @@ from models.evaluation import (EVAL_ARRAYS, Predict, bc_predict, constant_veloci
 from models.figures import plot_by_maneuver, plot_fanout, plot_sweep
 from models.planner import Planner
 from pipelines.artifacts import ArtifactStore, ArtifactWriter, Manifest
+from pipelines.config import ConfigError
 from pipelines.stages import features as features_stage
 from pipelines.stages import latents as latents_stage
 from pipelines.stages import samples, train
@@ -62,7 +63,6 @@ class RunSpec:
 
 
 def check_config(section: dict[str, Any]) -> None:
-    from pipelines.config import ConfigError
     if section["k_womd"] > section["k"]:
         raise ConfigError(f"evaluate.k_womd: must be <= evaluate.k ({section['k']}), got "
                           f"{section['k_womd']}")
@@ -180,7 +180,6 @@ def _fanout_positions(index: pl.DataFrame, n: int) -> list[int]:
 
 def _evaluate(ctx: RunContext, out: Path, config: dict[str, Any], features: Manifest,
               plan: dict[str, list[RunSpec]], models: dict[str, Manifest]) -> dict:
-    torch.manual_seed(config["seed"])
     arrays, index = _load_arrays(ctx, features, config["split"], config["max_samples"])
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     loaded = _load_models(ctx, models, device)
@@ -212,11 +211,11 @@ def _evaluate(ctx: RunContext, out: Path, config: dict[str, Any], features: Mani
                  ks[0], 1e3 * float(np.mean(times)))
     results = pl.concat(frames).with_columns(pl.lit(config["split"]).alias("split"))
     results.write_parquet(out / "results.parquet")
-    tables = _tables(plan, summary, results, config)
-    (out / "tables.md").write_text(tables + "\n")
+    experiments = {name: [r.key for r in rs] for name, rs in plan.items()}
+    (out / "tables.md").write_text(experiment_tables(experiments, summary, ks) + "\n\n"
+                                   + _maneuver_table(results, config["k"]) + "\n")
     (out / "summary.json").write_text(json.dumps(
-        {"experiments": {name: [r.key for r in rs] for name, rs in plan.items()},
-         "runs": summary}, indent=2, allow_nan=True) + "\n")
+        {"experiments": experiments, "runs": summary}, indent=2, allow_nan=True) + "\n")
     figures = _figures(out, plan, summary, results, arrays, index, fan_pos, kept, config)
     return {"samples": len(index), "runs": len(runs), "rows": results.height,
             "split": config["split"], "figures": figures,
@@ -250,33 +249,37 @@ def _fmt(v: Any, digits: int = 3) -> str:
     return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
 
 
-def _tables(plan: dict[str, list[RunSpec]], summary: dict[str, dict], results: pl.DataFrame,
-            config: dict[str, Any]) -> str:
+def experiment_tables(experiments: dict[str, list[str]], runs: dict[str, dict],
+                      ks: list[int]) -> str:
+    """Markdown tables of summary.json: experiments {name: [run key]}, runs {"key|K": row}."""
     cols = ("method", "goal", "sampler", "num_steps", "k", "min_ade", "min_fde", "miss",
             "min_fde_3s", "min_fde_5s", "min_fde_8s", "miss_8s", "ms_per_scene")
     heads = ("method", "goal", "sampler", "N", "K", "minADE", "minFDE", "MR@2m",
              "minFDE@3s", "@5s", "@8s", "WOMD MR@8s", "ms/scene")
     parts = []
-    for name, runs in plan.items():
+    for name, keys in experiments.items():
         lines = [f"## {name}", "", "| " + " | ".join(heads) + " |",
                  "|" + "---|" * len(heads)]
-        for k in sorted({config["k"], config["k_womd"]}, reverse=True):
-            for r in runs:
-                row = summary[f"{r.key}|{k}"]
+        for k in ks:
+            for key in keys:
+                row = runs[f"{key}|{k}"]
                 lines.append("| " + " | ".join(
                     _fmt(row[c], 1 if c == "ms_per_scene" else 3) for c in cols) + " |")
         parts.append("\n".join(lines))
-    by_man = (results.filter(pl.col("k") == config["k"])
+    return "\n\n".join(parts)
+
+
+def _maneuver_table(results: pl.DataFrame, k: int) -> str:
+    by_man = (results.filter(pl.col("k") == k)
               .group_by("method", "goal", "sampler", "num_steps", "maneuver")
               .agg(pl.col("min_ade").fill_nan(None).mean(), pl.len().alias("n"))
               .sort("method", "goal", "num_steps", "maneuver"))
-    lines = ["## minADE by maneuver (K = %d)" % config["k"], "",
+    lines = [f"## minADE by maneuver (K = {k})", "",
              "| method | goal | N | maneuver | samples | minADE |", "|---|---|---|---|---|---|"]
     for row in by_man.iter_rows(named=True):
         lines.append(f"| {row['method']} | {row['goal']} | {row['num_steps']} | "
                      f"{row['maneuver']} | {row['n']} | {_fmt(row['min_ade'])} |")
-    parts.append("\n".join(lines))
-    return "\n\n".join(parts)
+    return "\n".join(lines)
 
 
 def _figures(out: Path, plan, summary, results: pl.DataFrame, arrays, index: pl.DataFrame,

@@ -30,6 +30,7 @@ from models.inputs import input_statistics
 from models.networks import InputShapes, build_model, parameter_count
 from models.train import BEST, LATEST, Trainer
 from pipelines.artifacts import ArtifactWriter, Manifest
+from pipelines.config import ConfigError
 from pipelines.stages import latents as latents_stage
 from pipelines.stages import pca as pca_stage
 from pipelines.stages import samples
@@ -74,7 +75,6 @@ def run_variants(ctx: RunContext, variants: dict[str, dict[str, str]] | None = N
 
 
 def check_config(section: dict[str, Any]) -> None:
-    from pipelines.config import ConfigError
     try:
         resolve_config(section)
     except ValueError as e:
