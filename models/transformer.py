@@ -7,8 +7,8 @@ norm_first=True and activation="gelu"; attention probabilities get dropout too. 
 tokens are masked out of the keys, so they cannot change any valid token's output.
 
 Why not nn.TransformerEncoder: on CPU its dropout draws one Bernoulli sample per element
-from the Mersenne twister, which cost about a third of a training step at batch 256; this
-encoder's forward + backward is 1.3-1.45x faster (benchmarks/bench_transformer.py).
+from the Mersenne twister, which is slow; this encoder's forward + backward in training is
+1.36-1.61x faster (three runs of benchmarks/bench_transformer.py).
 :func:`fast_dropout` draws 16 random bits per element (four per 64-bit draw) and drops an
 element when they are below round(p 2^16): the same distribution up to p's rounding to
 1/65536, from the same seeded torch generator, so runs stay reproducible and resumable.
