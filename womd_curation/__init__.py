@@ -1,4 +1,5 @@
-"""Reading WOMD scenario shards without TensorFlow, the synthetic generator, curation filters."""
+"""Reading WOMD scenario shards without TensorFlow (TFRecord framing, the Scenario schema,
+decoding to arrays) and the curation filters; `womd_curation.synthetic` generates test shards."""
 
 from womd_curation.decode import decode_scenario, scenario_from_proto
 from womd_curation.errors import DecodeError, NoShardsError, ShardError, WomdError

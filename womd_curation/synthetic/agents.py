@@ -1,9 +1,9 @@
 """The other agents of a synthetic scenario and the assembled tracks (local frame).
 
-`make_agents` takes the SDC's plan (`synthetic_sdc`) and the signal timing it needs, places the
+`make_agents` takes the SDC's plan (`.sdc`) and the signal timing it needs, places the
 other agents (vehicles driving lanes and queueing at lights and stop signs, parked cars at the
 curb, pedestrians on sidewalks and crosswalks, cyclists, a few other objects), simulates the
-on-road ones together (`synthetic_sim`), and returns per-track arrays with WOMD-like
+on-road ones together (`.sim`), and returns per-track arrays with WOMD-like
 validity (tracks appear and disappear; gaps injected into a share of SDC tracks), tracking
 noise, sizes, tracks_to_predict, and the ground truth of the SDC's maneuver.
 """
@@ -14,14 +14,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from womd_curation.synthetic_map import LANE_BIKE, LANE_SURFACE, RoadMap, normals
-from womd_curation.synthetic_sdc import (
+from womd_curation.synthetic.geometry import normals
+from womd_curation.synthetic.map import LANE_BIKE, LANE_SURFACE, RoadMap
+from womd_curation.synthetic.sdc import (
     MPH, FastRng, brake_gap, choose_maneuver, plan_sdc, random_route, vehicle, vehicle_dims,
 )
-from womd_curation.synthetic_sim import (
-    ARROW_CAUTION, ARROW_GO, ARROW_STOP, CAUTION, CURRENT_INDEX, DT, GO, NUM_STEPS, STOP,
-    UNKNOWN, Mover, follow_paths, signal_plan, simulate,
-)
+from womd_curation.synthetic.signals import (ARROW_CAUTION, ARROW_GO, ARROW_STOP, CAUTION, GO, STOP,
+                                             UNKNOWN, signal_plan)
+from womd_curation.synthetic.sim import CURRENT_INDEX, DT, NUM_STEPS, Mover, follow_paths, simulate
 
 VEHICLE, PEDESTRIAN, CYCLIST, OTHER = 1, 2, 3, 4
 TIMES = np.arange(NUM_STEPS) * DT

@@ -15,8 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from womd_curation.synthetic_map import LANE_SURFACE, Lane, RoadMap, resample
-from womd_curation.synthetic_sim import Mover
+from womd_curation.synthetic.geometry import resample
+from womd_curation.synthetic.map import LANE_SURFACE, Lane, RoadMap
+from womd_curation.synthetic.sim import Mover
 
 MANEUVERS = ("cruise", "accelerate", "brake_to_stop", "left_turn", "right_turn", "lane_change",
              "wait_at_red", "static")
@@ -109,7 +110,7 @@ def vehicle(rng: np.random.Generator, route: list[int], s0: float, v0: float, vt
 
 def brake_gap(v: float, b: float, g0: float) -> float:
     """Gap to a standing obstacle (stop line or vehicle) at which the simulation's safe speed
-    falls below v, so that braking starts (see `synthetic_sim.simulate`)."""
+    falls below v, so that braking starts (see `.sim.simulate`)."""
     return g0 + 0.6 * v + v * v / (2 * b)
 
 
@@ -134,7 +135,7 @@ def random_route(rng: np.random.Generator, lanes: list[Lane], start: int, n_max:
 @dataclass
 class SdcPlan:
     """The SDC (mover), vehicles placed for its maneuver, the signal timing it needs on its
-    group (see `synthetic_sim.signal_plan`), its way through the junction, lane stretches kept
+    group (see `.sim.signal_plan`), its way through the junction, lane stretches kept
     free of other traffic, and truth fields."""
 
     mover: Mover

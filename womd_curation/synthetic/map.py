@@ -2,7 +2,7 @@
 
 A layout is a small road network: straight roads, curves, and 3-way / 4-way junctions with
 multi-lane roads in both directions (right-hand traffic). Everything here is in a local frame
-(metres, origin at the junction centre or the road's middle); `synthetic.py` rotates and
+(metres, origin at the junction centre or the road's middle); `.scene` rotates and
 offsets the scene into WOMD-like world coordinates.
 
 The routing graph is `RoadMap.lanes`: one `Lane` per full road lane (an arm's incoming or
@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-LANE_SPACING = 0.5  # metres between polyline points (WOMD: ~0.49 m)
+from womd_curation.synthetic.geometry import hermite, normals, offset, rect, resample, unit
 
 # RoadLine / RoadEdge / LaneCenter type codes of the WOMD schema.
 BROKEN_WHITE, SOLID_WHITE, SOLID_DOUBLE_YELLOW = 1, 2, 7
@@ -97,66 +97,6 @@ class RoadMap:
     crosswalk_arms: list[int] = field(default_factory=list)  # arm of each crosswalk (-1: mid-block)
     curve_radius: float = np.inf  # the tightest road curve (single-road layouts)
 
-
-# ---------------------------------------------------------------- geometry helpers
-
-
-def resample(pts: np.ndarray, spacing: float = LANE_SPACING) -> np.ndarray:
-    """(n, 2) polyline -> (m, 2) with equal steps of ~`spacing` metres (ends kept)."""
-    d = pts[1:] - pts[:-1]
-    s = np.empty(len(pts))
-    s[0] = 0.0
-    np.cumsum(np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]), out=s[1:])
-    m = max(2, int(round(s[-1] / spacing)) + 1)
-    t = np.arange(m) * (s[-1] / (m - 1))
-    out = np.empty((m, 2))
-    out[:, 0] = np.interp(t, s, pts[:, 0])
-    out[:, 1] = np.interp(t, s, pts[:, 1])
-    return out
-
-
-def normals(pts: np.ndarray) -> np.ndarray:
-    """Unit left normals of a polyline, (n, 2)."""
-    d = np.empty_like(pts)
-    d[1:-1] = pts[2:] - pts[:-2]
-    d[0] = pts[1] - pts[0]
-    d[-1] = pts[-1] - pts[-2]
-    norm = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
-    out = np.empty_like(pts)
-    out[:, 0] = -d[:, 1] / norm
-    out[:, 1] = d[:, 0] / norm
-    return out
-
-
-def offset(pts: np.ndarray, d: float | np.ndarray, nrm: np.ndarray | None = None) -> np.ndarray:
-    """The polyline moved `d` metres to its left (negative: right)."""
-    nrm = normals(pts) if nrm is None else nrm
-    return pts + nrm * np.asarray(d, dtype=float).reshape(-1, 1)
-
-
-_HERMITE_U = np.linspace(0.0, 1.0, 48)[:, None]
-_HERMITE_B = np.hstack((2 * _HERMITE_U**3 - 3 * _HERMITE_U**2 + 1, _HERMITE_U**3 - 2 * _HERMITE_U**2 + _HERMITE_U,
-                        -2 * _HERMITE_U**3 + 3 * _HERMITE_U**2, _HERMITE_U**3 - _HERMITE_U**2))
-
-
-def hermite(p0: np.ndarray, t0: np.ndarray, p1: np.ndarray, t1: np.ndarray,
-            scale: float = 1.0) -> np.ndarray:
-    """Cubic Hermite curve from p0 (unit tangent t0) to p1 (unit tangent t1), (48, 2)."""
-    m = scale * float(np.hypot(*(p1 - p0)))
-    return _HERMITE_B @ np.array([p0, m * t0, p1, m * t1])
-
-
-def unit(angle: float) -> np.ndarray:
-    return np.array([np.cos(angle), np.sin(angle)])
-
-
-def _length(pts: np.ndarray) -> float:
-    return float(np.hypot(np.diff(pts[:, 0]), np.diff(pts[:, 1])).sum())
-
-
-def _rect(c0: np.ndarray, c1: np.ndarray, nrm: np.ndarray, left: float, right: float) -> np.ndarray:
-    """Polygon (4, 2) spanning from c0 to c1 (along a road), `left` / `right` metres aside."""
-    return np.array([c0 - nrm * right, c1 - nrm * right, c1 + nrm * left, c0 + nrm * left])
 
 
 # ---------------------------------------------------------------- one road
@@ -323,12 +263,12 @@ def single_road(rng: np.random.Generator, layout: str, length: float, small: boo
         k = int(rng.integers(len(ref) // 4, 3 * len(ref) // 4))
         nrm = normals(ref)[k]
         t = np.array([nrm[1], -nrm[0]])
-        b.bumps.append(_rect(ref[k] - t * 0.6, ref[k] + t * 0.6, nrm, road.half_in, road.half_out))
+        b.bumps.append(rect(ref[k] - t * 0.6, ref[k] + t * 0.6, nrm, road.half_in, road.half_out))
     if rng.random() < 0.3:  # a mid-block crosswalk, uncontrolled
         k = int(rng.integers(len(ref) // 5, 4 * len(ref) // 5))
         nrm = normals(ref)[k]
         t = np.array([nrm[1], -nrm[0]])
-        b.crosswalks.append(_rect(ref[k] - t * 1.8, ref[k] + t * 1.8, nrm,
+        b.crosswalks.append(rect(ref[k] - t * 1.8, ref[k] + t * 1.8, nrm,
                                   road.half_in + 0.5, road.half_out + 0.5))
         b.cw_paths.append(np.array([ref[k] - nrm * (road.half_out + 1.5),
                                     ref[k] + nrm * (road.half_in + 1.5)]))
@@ -423,7 +363,7 @@ def junction(rng: np.random.Generator, layout: str, arm_length: float, small: bo
         r0 = r_stop[a] - cw_w - 1.0
         if has_cw:
             c0, c1 = u * (r_stop[a] - cw_w - 0.5), u * (r_stop[a] - 0.5)
-            b.crosswalks.append(_rect(c0, c1, nrm, roads[a].half_in + 0.3, roads[a].half_out + 0.3))
+            b.crosswalks.append(rect(c0, c1, nrm, roads[a].half_in + 0.3, roads[a].half_out + 0.3))
             mid = u * (r_stop[a] - cw_w / 2 - 0.5)
             b.cw_paths.append(np.array([mid - nrm * (roads[a].half_out + 1.5),
                                         mid + nrm * (roads[a].half_in + 1.5)]))
