@@ -30,6 +30,7 @@ from latent.codec import TrajectoryCodec
 from latent.fit import fit_codec, fit_latent_range, fit_pca_stream
 from latent.isotropic import IsotropicConfig, fit_isotropic
 from latent.synthetic import smooth_trajectories
+from latent.torch_codec import TorchTrajectoryCodec
 
 
 def make_data(n: int, seed: int = 0, block: int = 65536) -> np.ndarray:
@@ -113,7 +114,7 @@ def main() -> None:
     dec = median_time(lambda: codec.decode(z), reps)
     print(f"| numpy float64 | {args.batch / enc:,.0f} | {args.batch / dec:,.0f} |")
     for dtype in (torch.float32, torch.float64):
-        m = codec.torch(dtype=dtype)
+        m = TorchTrajectoryCodec.from_codec(codec, dtype=dtype)
         xt = torch.as_tensor(x, dtype=dtype)
         zt = torch.as_tensor(z, dtype=dtype)
         with torch.no_grad():

@@ -74,6 +74,7 @@ from features.schema import MAP_CHANNELS, sample_arrays
 from latent.codec import TrajectoryCodec
 from latent.fit import fit_codec_arrays
 from latent.synthetic import smooth_trajectories, truncated_valid
+from latent.torch_codec import TorchTrajectoryCodec
 from models.config import ModelConfig, preset
 from models.data import BatchOrder, MapReader, SplitData, batch_arrays, load_split_data
 from models.denoiser import SinusoidalTimeEmbedding
@@ -486,7 +487,7 @@ def bench_sampling(args: argparse.Namespace, arrays: dict[str, np.ndarray],
     torch.set_num_threads(1)
     cfg, _ = preset("paper")
     torch.manual_seed(0)
-    planner = Planner(LatentDiffusion(cfg), codec.torch())
+    planner = Planner(LatentDiffusion(cfg), TorchTrajectoryCodec.from_codec(codec))
     model = planner.model
     k, steps = args.k, args.num_steps
     one = scene_batch(arrays, slice(0, 1), cfg.goal, cfg.num_map_polylines)
@@ -531,7 +532,7 @@ def bench_eval(args: argparse.Namespace, arrays: dict[str, np.ndarray], codec: T
     torch.set_num_threads(args.eval_threads)
     cfg, _ = preset("paper")
     torch.manual_seed(0)
-    planner = Planner(LatentDiffusion(cfg), codec.torch())
+    planner = Planner(LatentDiffusion(cfg), TorchTrajectoryCodec.from_codec(codec))
     n = min(args.eval_scenes, len(arrays["future"]))
     sub = {name: a[:n] for name, a in arrays.items()}
     ks = sorted({args.k, 6}, reverse=True)

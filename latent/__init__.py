@@ -2,7 +2,8 @@
 
 Works on plain arrays (``future (N, 80, 2)`` metres, ``future_valid (N, 80)`` bool) and
 imports nothing from the other packages of the project. ``torch`` is imported only by
-:mod:`latent.torch_codec` (``TrajectoryCodec.torch()``); matplotlib only by :mod:`latent.figures`.
+:mod:`latent.torch_codec` (``TorchTrajectoryCodec.from_codec(codec)``), which depends on
+:mod:`latent.codec` and not the other way round; matplotlib only by :mod:`latent.figures`.
 
 Modules: ``arrays`` (shapes, chunks), ``isotropic``, ``quantile_sketch``, ``moments``, ``pca``,
 ``latent_range``, ``codec``, ``torch_codec``, ``fit`` (streamed three-pass fit), ``analysis``

@@ -5,7 +5,7 @@ Encode applies the paper's three steps; decode applies their inverses in reverse
     encode:  isotropic normalise  ->  PCA transform (whitened)  ->  latent min/max normalise
     decode:  latent un-normalise  ->  inverse PCA (whitening undone)  ->  isotropic denormalise
 
-The numpy path computes in float64; :meth:`TrajectoryCodec.torch` gives a batched,
+The numpy path computes in float64; `latent.torch_codec.TorchTrajectoryCodec.from_codec` gives a batched,
 differentiable ``torch.nn.Module`` on any device and dtype (:mod:`latent.torch_codec`).
 
 A codec directory (:meth:`TrajectoryCodec.save`) holds, without any pickle:
@@ -22,7 +22,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -30,11 +30,6 @@ from latent.arrays import FUTURE_DIM, FUTURE_STEPS, flatten, unflatten
 from latent.isotropic import IsotropicStats
 from latent.latent_range import LatentRange
 from latent.pca import PCABasis
-
-if TYPE_CHECKING:
-    import torch
-
-    from latent.torch_codec import TorchTrajectoryCodec
 
 SCHEMA = "latent.codec/1"
 CODEC_JSON = "codec.json"
@@ -83,12 +78,6 @@ class TrajectoryCodec:
     def reconstruct(self, future: np.ndarray) -> np.ndarray:
         """``decode(encode(future))``, ``(..., 80, 2)`` metres: the rank-k approximation."""
         return self.decode(self.encode(future))
-
-    def torch(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> TorchTrajectoryCodec:
-        """The codec as a ``torch.nn.Module`` (buffers on ``device``, ``dtype`` default float32)."""
-        from latent.torch_codec import TorchTrajectoryCodec
-
-        return TorchTrajectoryCodec.from_codec(self, device=device, dtype=dtype)
 
     # ---- storage ---------------------------------------------------------------------------
     def save(self, directory: str | os.PathLike) -> list[Path]:

@@ -9,6 +9,7 @@ import torch
 
 from latent.fit import fit_codec_arrays
 from latent.synthetic import smooth_trajectories
+from latent.torch_codec import TorchTrajectoryCodec
 from models.evaluation import score
 from models.metrics import displacement_metrics
 
@@ -33,7 +34,7 @@ def _arrays(future: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def test_encode_decode_scores_the_pca_reconstruction_error(codec, truth):
-    decoded = codec.torch(dtype=torch.float64).decode(
+    decoded = TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64).decode(
         torch.from_numpy(codec.encode(truth))).numpy()
     m = score(decoded[:, None], _arrays(truth), slice(None), ks=[1])[1]
     reconstruction = np.linalg.norm(codec.reconstruct(truth) - truth, axis=-1).mean(axis=1)
@@ -47,7 +48,7 @@ def test_a_one_metre_offset_scores_one_metre(codec, truth):
     np.testing.assert_allclose(m["min_ade"], 1.0, rtol=1e-12)
     np.testing.assert_allclose(m["min_fde"], 1.0, rtol=1e-12)
     z = codec.encode(shifted)
-    decoded = codec.torch(dtype=torch.float64).decode(torch.from_numpy(z)).numpy()
+    decoded = TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64).decode(torch.from_numpy(z)).numpy()
     m = score(decoded[:, None], _arrays(truth), slice(None), ks=[1])[1]
     assert abs(m["min_ade"].mean() - 1.0) < 0.05
 

@@ -13,6 +13,7 @@ from latent.codec import TrajectoryCodec
 from latent.fit import fit_codec_arrays
 from latent.latent_range import LatentRange, LatentRangeAccumulator
 from latent.synthetic import smooth_trajectories, truncated_valid
+from latent.torch_codec import TorchTrajectoryCodec
 
 N = 12000
 
@@ -92,7 +93,7 @@ def test_round_trip_error_in_metres(codec, test_set):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_torch_matches_numpy(codec, test_set, dtype):
-    m = codec.torch(dtype=dtype)
+    m = TorchTrajectoryCodec.from_codec(codec, dtype=dtype)
     assert {b for b, _ in m.named_buffers()} == {"enc_shift", "enc_matrix", "enc_offset", "dec_matrix", "dec_offset"}
     x = torch.as_tensor(test_set, dtype=dtype)
     x64 = x.double().numpy()  # the same (rounded) input on both sides
@@ -116,7 +117,7 @@ def test_torch_matches_numpy(codec, test_set, dtype):
 
 
 def test_torch_is_differentiable_and_movable(codec, test_set):
-    m = codec.torch(dtype=torch.float64)
+    m = TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64)
     z = torch.tensor(np.random.default_rng(3).uniform(-1, 1, (8, 16)), requires_grad=True)
     loss = (m.decode(z) - torch.as_tensor(test_set[:8])).pow(2).sum()
     loss.backward()
@@ -132,7 +133,7 @@ def test_torch_is_differentiable_and_movable(codec, test_set):
     state = m.state_dict()
     assert set(state) == {"enc_shift", "enc_matrix", "enc_offset", "dec_matrix", "dec_offset"}
     if torch.cuda.is_available():
-        mc = codec.torch(device="cuda")
+        mc = TorchTrajectoryCodec.from_codec(codec, device="cuda")
         zc = mc.encode(torch.as_tensor(test_set[:4], dtype=torch.float32, device="cuda"))
         assert zc.device.type == "cuda"
 

@@ -15,6 +15,7 @@ import torch
 
 from latent.fit import fit_codec_arrays
 from latent.synthetic import smooth_trajectories
+from latent.torch_codec import TorchTrajectoryCodec
 from models.config import ModelConfig
 from models.denoiser import MLPDenoiser, SinusoidalTimeEmbedding
 from models.encoder import StateEncoder
@@ -455,7 +456,7 @@ def planner_parts(codec):
     arrays = store_arrays(3, seed=5)
     torch.manual_seed(0)
     model = LatentDiffusion(TINY, SHAPES, input_statistics(arrays, "route")).eval()
-    return model, codec.torch(dtype=torch.float64), scene_batch(arrays, slice(None), "route")
+    return model, TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64), scene_batch(arrays, slice(None), "route")
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor) -> float:

@@ -16,6 +16,7 @@ import zarr
 
 from latent.fit import fit_codec_arrays
 from latent.synthetic import smooth_trajectories, truncated_valid
+from latent.torch_codec import TorchTrajectoryCodec
 from models.checkpoint import (CheckpointError, check_matches, load_checkpoint, model_payload,
                                restore_model, save_checkpoint)
 from models.config import ModelConfig, TrainConfig
@@ -124,7 +125,7 @@ def test_diffusion_overfits_eight_samples(codec):
     assert before > 0.8 and after < before / 10, (before, after)
     # Each scene has one future: the planner's samples are near that scene's latent (and
     # far from the other scenes'), so the conditioning reaches the right rows.
-    planner = Planner(model, codec.torch(dtype=torch.float64))
+    planner = Planner(model, TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64))
     for steps in (20, 100):
         z = planner.sample_latents(batch, k=4, num_steps=steps, seed=0)
         dist = (z[:, :, None, :] - z0[None, None]).abs().mean(-1).mean(1)     # (8, 8)
@@ -184,7 +185,7 @@ LINEAGE = {"features": "f" * 8, "latents": "l" * 8, "pca": "p" * 8}
 
 
 def _payload(model, mcfg, codec, step=7, tcfg=TrainConfig(steps=20)):
-    return model_payload(model, mcfg, tcfg, SHAPES, codec.torch(dtype=torch.float64),
+    return model_payload(model, mcfg, tcfg, SHAPES, TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64),
                          LINEAGE, "demo", step)
 
 
@@ -223,7 +224,7 @@ def test_planner_from_checkpoint(tmp_path, codec):
     model = LatentDiffusion(TINY, SHAPES, input_statistics(arrays, "route")).eval()
     path = save_checkpoint(tmp_path / "best.pt", _payload(model, TINY, codec))
     batch = scene_batch(arrays, slice(None), "route")
-    ref = Planner(model, codec.torch(dtype=torch.float64)).sample_latents(batch, 3, 10, seed=1)
+    ref = Planner(model, TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64)).sample_latents(batch, 3, 10, seed=1)
     planner = Planner.from_checkpoint(path)
     torch.testing.assert_close(planner.sample_latents(batch, 3, 10, seed=1), ref,
                                rtol=0, atol=0)
@@ -288,7 +289,7 @@ def _trainer(store: Store, codec, directory: Path, cls=Trainer, model_cfg=RESUME
     model = build_model(model_cfg, SHAPES, input_statistics(train.small | {
         "map": train.map_in_memory[0], "map_valid": train.map_in_memory[1]}, "route"), ISO)
     return cls(model, model_cfg, TRAIN_CFG, train, val, directory,
-               codec.torch(dtype=torch.float64), SHAPES, LINEAGE, "demo")
+               TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64), SHAPES, LINEAGE, "demo")
 
 
 def _curve(history):

@@ -23,6 +23,7 @@ import torch
 import zarr
 
 from latent.codec import TrajectoryCodec
+from latent.torch_codec import TorchTrajectoryCodec
 from models.checkpoint import CheckpointError
 from models.config import ModelConfig, TrainConfig, preset
 from models.data import gather_rows, load_split_data
@@ -199,7 +200,7 @@ def _train(ctx: RunContext, writer: ArtifactWriter, config: dict, lat: Manifest,
 
     lineage = {"features": features.fingerprint, "latents": lat.fingerprint,
                "pca": pca.fingerprint}
-    trainer = Trainer(model, mcfg, tcfg, train, val, ckpt_dir, codec.torch(dtype=torch.float64),
+    trainer = Trainer(model, mcfg, tcfg, train, val, ckpt_dir, TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64),
                       shapes, lineage, config["preset"], device, on_metrics)
     try:
         result = trainer.run()
