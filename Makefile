@@ -30,11 +30,12 @@ bench: install
 	$(PY) benchmarks/bench_models.py
 	$(PY) benchmarks/bench_transformer.py
 
-# Regenerate the committed protobuf module from womd_curation/proto/scenario.proto.
+# Regenerate the committed protobuf modules from womd_curation/proto/*.proto (the Scenario
+# schema and the motion challenge submission).
 # grpcio-tools 1.64 emits gencode for protobuf 5.26, which every runtime >= 5.26.1 accepts.
 proto:
 	$(PYTHON) -m venv /tmp/ev-protoc && /tmp/ev-protoc/bin/pip install -q "grpcio-tools==1.64.1"
-	/tmp/ev-protoc/bin/python -m grpc_tools.protoc -I. --python_out=. womd_curation/proto/scenario.proto
+	/tmp/ev-protoc/bin/python -m grpc_tools.protoc -I. --python_out=. womd_curation/proto/scenario.proto womd_curation/proto/motion_submission.proto
 
 clean:
 	rm -rf $(VENV) demo_out artifacts

@@ -79,6 +79,29 @@ def _parser() -> argparse.ArgumentParser:
     plot.add_argument("--from", dest="ref", default="features", help="features[@FINGERPRINT]")
     plot.add_argument("--artifacts", default=None)
     plot.add_argument("--config", default=None)
+    export = sub.add_parser("export-predictions",
+                            help="an evaluate artifact's samples as the official WOMD "
+                                 "MotionChallengeSubmission (binary protobuf)")
+    export.add_argument("--out", required=True, help="the .binproto file to write")
+    export.add_argument("--from", dest="ref", default="evaluate", help="evaluate[@FINGERPRINT]")
+    export.add_argument("--model", default="diffusion_route",
+                        choices=("diffusion_route", "diffusion_endpoint", "bc_mlp",
+                                 "constant_velocity"), help="which evaluated model's samples")
+    export.add_argument("--split", default=None,
+                        help="default: the split evaluate scored (another split of the same "
+                             "sample store, e.g. testing, is sampled the same way, unchecked)")
+    export.add_argument("--scores", choices=("density", "uniform"), default="density",
+                        help="trajectory confidences: endpoint density among the K samples, "
+                             "or 1/6 each")
+    export.add_argument("--account-name", default="")
+    export.add_argument("--method-name", default="efficient-virtuoso",
+                        help="unique_method_name")
+    export.add_argument("--author", dest="authors", action="append", default=[])
+    export.add_argument("--affiliation", default="")
+    export.add_argument("--description", default="")
+    export.add_argument("--method-link", default="")
+    export.add_argument("--artifacts", default=None)
+    export.add_argument("--config", default=None)
     for name, text in (("ls", "list artifacts"), ("show", "show a manifest and its lineage"),
                        ("verify", "check artifact files against their manifests")):
         p = sub.add_parser(name, help=text)
@@ -190,6 +213,28 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from pipelines.export import export_predictions
+    from womd_curation.submission import SubmissionInfo
+
+    store = _store(args, load_config(args.config))
+    info = SubmissionInfo(account_name=args.account_name, unique_method_name=args.method_name,
+                          authors=tuple(args.authors), affiliation=args.affiliation,
+                          description=args.description, method_link=args.method_link)
+    r = export_predictions(store, Path(args.out), args.ref, args.model, args.split,
+                           args.scores, info)
+    print(f"wrote {r.path} ({r.bytes} bytes): {r.scenarios} scenarios, {r.objects} objects, "
+          f"{r.trajectories} trajectories of 16 points at 2 Hz, global frame ({r.model}, "
+          f"{r.split})")
+    if r.check_samples:
+        same = r.check_max_abs_diff_m <= 1e-6
+        print(f"{'reproduced' if same else 'WARNING: did not reproduce'} evaluate's samples: "
+              f"minADE (K = 6) of {r.check_samples} samples within "
+              f"{r.check_max_abs_diff_m:.2e} m of results.parquet"
+              + ("" if same else " (another device or torch build than evaluate's?)"))
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipelines.demo import run_demo
 
@@ -198,7 +243,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"run": cmd_run, "ls": cmd_ls, "show": cmd_show, "verify": cmd_verify,
-            "synth": cmd_synth, "demo": cmd_demo, "plot": cmd_plot}
+            "synth": cmd_synth, "demo": cmd_demo, "plot": cmd_plot,
+            "export-predictions": cmd_export}
 
 
 class _StderrHandler(logging.StreamHandler):
