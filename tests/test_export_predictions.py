@@ -5,7 +5,8 @@ in the global frame against the raw shards and evaluate's own numbers."""
 from __future__ import annotations
 
 import json
-import shutil
+import os
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,7 @@ official_scenario = pytest.importorskip(
     "waymo_open_dataset.protos.scenario_pb2",
     reason="official schema absent: pip install --no-deps waymo-open-dataset-tf-2-12-0")
 
+REPO = Path(__file__).resolve().parents[1]
 TRAIN = ["--set", "train.preset=demo", "--set", "train.steps=8",
          "--set", "train.checkpoint_every=4", "--no-progress"]
 EVAL = ["--set", "train.preset=demo", "--set", "evaluate.experiment=main",
@@ -34,10 +36,10 @@ def _run(*args) -> int:
     return main([str(a) for a in args])
 
 
-def _evaluated(root: Path, ego: str) -> Path:
+def _evaluated(root: Path, ego: str, train_scenarios: int = 40) -> Path:
     sets = ["--set", f"curate.ego={ego}"]
-    generate_shards(root / "in" / "training", SyntheticConfig(num_scenarios=40, num_shards=2,
-                                                              seed=41))
+    generate_shards(root / "in" / "training", SyntheticConfig(num_scenarios=train_scenarios,
+                                                              num_shards=2, seed=41))
     generate_shards(root / "in" / "validation", SyntheticConfig(num_scenarios=14, num_shards=2,
                                                                 seed=42))
     art = root / "art"
@@ -163,7 +165,8 @@ def test_export_decodes_with_the_official_protos_in_the_global_frame(sdc, tmp_pa
 
 
 def test_tracks_to_predict_every_kept_vehicle(tmp_path_factory, tmp_path, capsys):
-    art = _evaluated(tmp_path_factory.mktemp("export_ttp"), "tracks_to_predict")
+    # the PCA whitens 16 components: it needs more than 16 complete training futures
+    art = _evaluated(tmp_path_factory.mktemp("export_ttp"), "tracks_to_predict", 64)
     out = tmp_path / "ttp.binproto"
     capsys.readouterr()
     assert _run("export-predictions", "--artifacts", art, "--out", out) == 0
@@ -180,6 +183,31 @@ def test_tracks_to_predict_every_kept_vehicle(tmp_path_factory, tmp_path, capsys
             s.ParseFromString(raw.data)
             ttp[s.scenario_id] = {s.tracks[r.track_index].id for r in s.tracks_to_predict}
     assert all(obj in ttp[scen] for scen, obj in pairs)
+
+
+def test_official_metrics_script_agrees_with_evaluate(sdc, tmp_path):
+    """tools/official_motion_metrics.py in Waymo's own environment (its pins cannot live in
+    ours): set EV_WOD_PYTHON to that environment's python to run this."""
+    python = os.environ.get("EV_WOD_PYTHON")
+    if not python:
+        pytest.skip("EV_WOD_PYTHON not set (a python with waymo-open-dataset-tf-2-12-0 and its "
+                    "pins, see README 'Using it from TensorFlow / JAX')")
+    out, js = tmp_path / "p.binproto", tmp_path / "m.json"
+    assert _run("export-predictions", "--artifacts", sdc, "--out", out) == 0
+    done = subprocess.run([python, str(REPO / "tools" / "official_motion_metrics.py"),
+                           "--submission", str(out), "--scenarios",
+                           str(sdc.parent / "in" / "validation"), "--json", str(js)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    table = json.loads(js.read_text())
+    results = pl.read_parquet(_only(sdc, "evaluate") / "results.parquet").filter(
+        (pl.col("method") == "diffusion") & (pl.col("k") == 6))
+    for step, t in ((5, "3s"), (9, "5s"), (15, "8s")):
+        row = table[f"TYPE_VEHICLE_{step}"]     # the synthetic SDCs are vehicles
+        for theirs, ours in (("minADE", f"min_ade_{t}"), ("minFDE", f"min_fde_{t}"),
+                             ("MissRate", f"miss_{t}")):
+            assert row[theirs] == pytest.approx(
+                results[ours].fill_nan(None).mean(), abs=2e-3), (step, theirs)
 
 
 def test_scores_bc_and_constant_velocity(sdc, tmp_path, capsys):
