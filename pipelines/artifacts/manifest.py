@@ -9,8 +9,10 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from pipelines.artifacts.errors import ArtifactError
-from pipelines.artifacts.fingerprints import FP_RE, SHA_RE, STAGE_RE, canon, canonical_json
+from pipelines.artifacts.errors import ArtifactError, ArtifactNotFoundError
+from pipelines.artifacts.fingerprints import (FP_RE, SHA_RE, STAGE_RE, canon, canonical_json,
+                                              check_fp, check_stage)
+from pipelines.artifacts.fsutil import storage_error
 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_VERSION = 1
@@ -134,3 +136,29 @@ class Manifest:
         except ValueError as e:
             raise ArtifactError(f"manifest is not valid JSON: {e}") from None
         return cls.from_dict(d)
+
+
+def artifact_dir(root: Path, stage: str, fp: str) -> Path:
+    """The final directory ``ROOT/<stage>/<fp>`` of an artifact (whether or not it exists)."""
+    check_stage(stage)
+    check_fp(fp)
+    return Path(root) / stage / fp
+
+
+def read_manifest(root: Path, stage: str, fp: str) -> Manifest:
+    """The manifest of the committed ``stage@fp`` under ``root``; ArtifactNotFoundError when
+    there is none, ArtifactError (one line, naming the file) when it is unreadable or wrong."""
+    mpath = artifact_dir(root, stage, fp) / MANIFEST_NAME
+    try:
+        text = mpath.read_text()
+    except FileNotFoundError:
+        raise ArtifactNotFoundError(f"no committed artifact {stage}@{fp} in {root}") from None
+    except OSError as e:
+        raise storage_error(f"cannot read manifest of {stage}@{fp}", e, mpath) from e
+    try:
+        m = Manifest.from_json(text)
+    except ArtifactError as e:
+        raise ArtifactError(f"bad manifest {mpath}: {e}") from None
+    if (m.stage, m.fingerprint) != (stage, fp):
+        raise ArtifactError(f"bad manifest {mpath}: it describes {m.ref}")
+    return m

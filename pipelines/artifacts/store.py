@@ -10,9 +10,9 @@ from typing import Any
 
 from pipelines.artifacts.digests import DIGEST_CACHE_NAME, describe_files
 from pipelines.artifacts.errors import ArtifactError, ArtifactNotFoundError
-from pipelines.artifacts.fingerprints import FP_RE, PREFIX_RE, STAGE_RE, check_fp, check_stage, fingerprint, sha256_file
+from pipelines.artifacts.fingerprints import FP_RE, PREFIX_RE, STAGE_RE, check_stage, fingerprint, sha256_file
 from pipelines.artifacts.fsutil import scan_files, storage_error
-from pipelines.artifacts.manifest import MANIFEST_NAME, Manifest
+from pipelines.artifacts.manifest import MANIFEST_NAME, Manifest, artifact_dir, read_manifest
 from pipelines.artifacts.writer import ArtifactWriter
 
 log = logging.getLogger(__name__)
@@ -29,27 +29,11 @@ class ArtifactStore:
 
     def path(self, stage: str, fp: str) -> Path:
         """The final directory ``ROOT/<stage>/<fp>`` (whether or not it exists)."""
-        check_stage(stage)
-        check_fp(fp)
-        return self.root / stage / fp
+        return artifact_dir(self.root, stage, fp)
 
     def load_manifest(self, stage: str, fp: str) -> Manifest:
         """The manifest of a committed artifact; ArtifactNotFoundError / ArtifactError."""
-        mpath = self.path(stage, fp) / MANIFEST_NAME
-        try:
-            text = mpath.read_text()
-        except FileNotFoundError:
-            raise ArtifactNotFoundError(f"no committed artifact {stage}@{fp} in {self.root}") \
-                from None
-        except OSError as e:
-            raise storage_error(f"cannot read manifest of {stage}@{fp}", e, mpath) from e
-        try:
-            m = Manifest.from_json(text)
-        except ArtifactError as e:
-            raise ArtifactError(f"bad manifest {mpath}: {e}") from None
-        if (m.stage, m.fingerprint) != (stage, fp):
-            raise ArtifactError(f"bad manifest {mpath}: it describes {m.ref}")
-        return m
+        return read_manifest(self.root, stage, fp)
 
     def exists(self, stage: str, fp: str) -> bool:
         """True iff ``stage@fp`` is committed (final directory with a valid manifest)."""
@@ -217,4 +201,4 @@ class ArtifactStore:
     def writer(self, stage: str, fp: str, *, wait: bool = True, timeout: float | None = None,
                force: bool = False) -> ArtifactWriter:
         """An :class:`ArtifactWriter` for ``stage@fp``; use it as a context manager."""
-        return ArtifactWriter(self, stage, fp, wait=wait, timeout=timeout, force=force)
+        return ArtifactWriter(self.root, stage, fp, wait=wait, timeout=timeout, force=force)

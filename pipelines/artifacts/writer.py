@@ -13,16 +13,13 @@ import uuid
 from collections.abc import Callable, Mapping
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from pipelines.artifacts.errors import ArtifactError, ArtifactExistsError, ArtifactLockedError
 from pipelines.artifacts.fingerprints import canon, fingerprint, package_versions
 from pipelines.artifacts.fsutil import (STORAGE_ERRNOS, TMP_PREFIX, atomic_write, fsync_dir, hash_and_sync,
                                         link_or_copy, remove_path, scan_files, storage_error)
-from pipelines.artifacts.manifest import MANIFEST_NAME, Manifest
-
-if TYPE_CHECKING:
-    from pipelines.artifacts.store import ArtifactStore
+from pipelines.artifacts.manifest import MANIFEST_NAME, Manifest, artifact_dir, read_manifest
 
 log = logging.getLogger(__name__)
 
@@ -45,12 +42,12 @@ class ArtifactWriter:
     OSError (disk full, read-only, permission, file too large) becomes an ArtifactError.
     """
 
-    def __init__(self, store: ArtifactStore, stage: str, fp: str, *, wait: bool = True,
+    def __init__(self, root: str | os.PathLike[str], stage: str, fp: str, *, wait: bool = True,
                  timeout: float | None = None, force: bool = False) -> None:
-        self.store = store
+        self.root = Path(root)
         self.stage = stage
         self.fingerprint = fp
-        self.final_dir = store.path(stage, fp)
+        self.final_dir = artifact_dir(self.root, stage, fp)
         self.stage_dir = self.final_dir.parent
         self.lock_path = self.stage_dir / f".{fp}.lock"
         self.work_dir = self.stage_dir / f".{fp}.partial"
@@ -136,7 +133,7 @@ class ArtifactWriter:
             self._t0 = time.monotonic()
             self._recover_trash()
             try:
-                self.existing = self.store.load_manifest(self.stage, self.fingerprint)
+                self.existing = read_manifest(self.root, self.stage, self.fingerprint)
             except ArtifactError:
                 self.existing = None
             if self.existing is not None and not self.force:
@@ -192,6 +189,13 @@ class ArtifactWriter:
                 except (OSError, ArtifactError):
                     pass
             remove_path(stale)
+
+    def _is_committed(self) -> bool:
+        try:
+            read_manifest(self.root, self.stage, self.fingerprint)
+        except ArtifactError:
+            return False
+        return True
 
     def _check_active(self) -> None:
         if self._fd is None:
@@ -313,7 +317,7 @@ class ArtifactWriter:
         if expected != self.fingerprint:
             raise ArtifactError(f"cannot commit {self.ref}: its config and inputs give "
                                 f"fingerprint {expected}")
-        if not self.force and self.store.exists(self.stage, self.fingerprint):
+        if not self.force and self._is_committed():
             raise ArtifactExistsError(f"{self.ref} is already committed at {self.final_dir} "
                                       f"(use force to replace it)")
         if wall_time_s is None:
