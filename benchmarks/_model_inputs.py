@@ -1,0 +1,140 @@
+"""Synthetic sample-store arrays and stores with the features stage's layout, for the model
+benchmarks (see bench_models.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+
+from features.schema import MAP_CHANNELS, sample_arrays
+from latent.synthetic import smooth_trajectories, truncated_valid
+from models.inputs import SCENE_ARRAYS
+
+
+BATCH = 256
+# The features stage's store layout (pipelines/stages/features.py).
+CHUNK_BYTES = 4 * 2**20
+SAMPLES_PER_CHUNK = 64
+STORE_CODEC = BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")
+TRAIN_READS = SCENE_ARRAYS + ("future", "future_valid")
+"""The arrays the training path reads from the sample store (z_norm comes from the latents)."""
+
+
+# -- synthetic samples and the store ------------------------------------------------------------
+
+def _counts(rng: np.random.Generator, n: int, lo: int, hi: int) -> np.ndarray:
+    """Valid entities per sample in [lo, hi]; every 8th sample has hi (a batch's densest
+    sample fixes the encoder's token count, as in real data)."""
+    c = rng.integers(lo, hi + 1, n)
+    c[::8] = hi
+    return c
+
+
+def _nearest_first(xy: np.ndarray) -> np.ndarray:
+    """(n, E, 2) positions sorted by distance to the ego along E."""
+    order = np.argsort(np.hypot(xy[..., 0], xy[..., 1]), axis=1)
+    return np.take_along_axis(xy, order[..., None], 1)
+
+
+def synthetic_arrays(n: int, seed: int = 0, num_agents: int = 16, num_polylines: int = 64,
+                     points: int = 10) -> dict[str, np.ndarray]:
+    """Store arrays (features.schema names and dtypes) of n plausible samples: nearest-first
+    lane polylines 75-100 % valid (2.2 m spacing, gentle curvature, per-polyline channels
+    repeated on the points, 15 % with a signal), agents about half valid, a moving ego, smooth
+    futures with route / endpoint goals taken from them; padding is zeros."""
+    rng = np.random.default_rng(seed)
+    ch = {c: i for i, c in enumerate(MAP_CHANNELS)}
+    # Map.
+    p, k = num_polylines, points
+    start = np.stack([rng.uniform(-60, 80, (n, p)), rng.uniform(-40, 40, (n, p))], -1)
+    start = _nearest_first(start)
+    heading = rng.uniform(-np.pi, np.pi, (n, p, 1)) + rng.normal(0, 0.02, (n, p, 1)) * np.arange(k)
+    seg = 2.2 * np.stack([np.cos(heading), np.sin(heading)], -1)
+    xy = start[:, :, None] + np.concatenate([np.zeros_like(seg[:, :, :1]),
+                                             np.cumsum(seg[:, :, :-1], 2)], 2)
+    m = np.zeros((n, p, k, len(MAP_CHANNELS)), np.float32)
+    m[..., ch["x"]], m[..., ch["y"]] = xy[..., 0], xy[..., 1]
+    m[..., ch["dir_cos"]], m[..., ch["dir_sin"]] = np.cos(heading), np.sin(heading)
+    m[..., ch["is_lane"]] = 1
+    m[..., ch["type_code"]] = rng.choice([1, 2, 3], (n, p, 1), p=[0.2, 0.7, 0.1])
+    signal = rng.random((n, p)) < 0.15
+    state = rng.integers(1, 9, (n, p))
+    m[..., ch["has_signal"]] = signal[..., None]
+    m[..., ch["signal_stop"]] = (signal & np.isin(state, (1, 4, 7)))[..., None]
+    m[..., ch["signal_caution"]] = (signal & np.isin(state, (2, 5, 8)))[..., None]
+    m[..., ch["signal_go"]] = (signal & np.isin(state, (3, 6)))[..., None]
+    m[..., ch["signal_state"]] = (state * signal)[..., None]
+    map_valid = np.arange(p) < _counts(rng, n, int(0.75 * p), p)[:, None]
+    m *= map_valid[..., None, None]
+    # Agents.
+    a = num_agents
+    ag = np.zeros((n, a, 11), np.float32)
+    pos = np.stack([rng.uniform(-15, 80, (n, a)), rng.uniform(-30, 30, (n, a))], -1)
+    pos = _nearest_first(pos)
+    yaw = rng.normal(0, 0.3, (n, a)) + np.pi * (rng.random((n, a)) < 0.3)
+    speed = rng.uniform(0, 15, (n, a)) * (rng.random((n, a)) < 0.7)
+    kind = rng.choice(3, (n, a), p=[0.8, 0.15, 0.05])
+    ag[..., 0:2] = pos
+    ag[..., 2], ag[..., 3] = speed * np.cos(yaw), speed * np.sin(yaw)
+    ag[..., 4], ag[..., 5] = np.cos(yaw), np.sin(yaw)
+    ag[..., 6] = np.where(kind == 1, 0.8, rng.normal(4.6, 0.4, (n, a)))
+    ag[..., 7] = np.where(kind == 1, 0.8, rng.normal(1.9, 0.15, (n, a)))
+    ag[..., 8], ag[..., 9] = kind == 0, kind == 1
+    ag[..., 10] = (kind == 0) & (speed == 0) & (rng.random((n, a)) < 0.5)
+    agents_valid = np.arange(a) < _counts(rng, n, 3, 13)[:, None]
+    ag *= agents_valid[..., None]
+    # Ego history (moving along +x, current step last), future and goals.
+    v = rng.uniform(0, 20, n)
+    steps = np.arange(-10, 1) * 0.1
+    ego = np.zeros((n, 11, 6), np.float32)
+    ego[..., 0] = v[:, None] * steps
+    ego[..., 1] = rng.normal(0, 0.02, (n, 11))
+    ego[..., 2] = 1
+    ego[..., 4] = v[:, None]
+    ego_valid = np.ones((n, 11), bool)
+    ego_valid[rng.random(n) < 0.05, :3] = False
+    ego *= ego_valid[..., None]
+    future = smooth_trajectories(n, rng, noise_m=0.02).astype(np.float32)
+    future_valid = truncated_valid(n, rng, share=0.1)
+    d = np.diff(future, axis=1, prepend=np.zeros_like(future[:, :1]))
+    future_heading = np.arctan2(d[..., 1], d[..., 0]).astype(np.float32)
+    future *= future_valid[..., None]
+    future_heading *= future_valid
+    route = np.array([9, 19, 29, 39, 49])
+    return {
+        "ego_history": ego, "ego_history_valid": ego_valid, "agents": ag,
+        "agents_valid": agents_valid, "map": m, "map_valid": map_valid,
+        "goal_route": future[:, route].copy(), "goal_route_valid": future_valid[:, route].copy(),
+        "goal_endpoint": future[:, -1].copy(), "goal_endpoint_valid": future_valid[:, -1].copy(),
+        "future": future, "future_heading": future_heading, "future_valid": future_valid,
+    }
+
+
+def chunk_rows(per_sample_shape: tuple[int, ...], dtype: np.dtype) -> int:
+    """The features stage's rule: a multiple of 64 samples, at most 4 MiB uncompressed."""
+    per_sample = int(np.prod(per_sample_shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    return SAMPLES_PER_CHUNK * max(1, CHUNK_BYTES // max(1, per_sample * SAMPLES_PER_CHUNK))
+
+
+def write_store(path: Path, arrays: dict[str, np.ndarray]) -> zarr.Group:
+    """A one-split sample store in the features stage's layout; returns the split group."""
+    n = len(arrays["future"])
+    group = zarr.open_group(str(path), mode="w")
+    for spec in sample_arrays():
+        a = arrays[spec.name]
+        assert a.shape[1:] == spec.shape and a.dtype == spec.dtype, spec
+        z = group.create_array(spec.name, shape=a.shape, dtype=a.dtype,
+                               chunks=(min(n, chunk_rows(spec.shape, spec.dtype)), *spec.shape),
+                               compressors=STORE_CODEC, fill_value=0)
+        z[...] = a
+    return group
+
+
+def store_bytes(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+
+# -- timing helpers ------------------------------------------------------------------------------
