@@ -17,46 +17,21 @@ decompressed, then the error.
 
 from __future__ import annotations
 
-import functools
 import gzip
 import mmap
 import os
 import struct
 import zlib
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
-import google_crc32c
-import numpy as np
-
+from womd_curation import storage
 from womd_curation.errors import ShardError
+from womd_curation.framing import (_FOOTER, _GZIP_MAGIC, _HEADER, RawRecord, _header_at,
+                                   header_candidates, masked_crc32c)
+from womd_curation.tfstream import read_stream_records
 
-_HEADER = struct.Struct("<QI")
-_FOOTER = struct.Struct("<I")
-_MASK_DELTA = 0xA282EAD8
-_GZIP_MAGIC = b"\x1f\x8b"
 _GZIP_FEED = 1 << 16  # compressed bytes per decompress call
-
-
-def masked_crc32c(data: bytes | memoryview) -> int:
-    """TensorFlow's masked CRC32C of `data`."""
-    crc = google_crc32c.value(bytes(data) if isinstance(data, memoryview) else data)
-    return (((crc >> 15) | (crc << 17)) + _MASK_DELTA) & 0xFFFFFFFF
-
-
-@dataclass(frozen=True)
-class RawRecord:
-    """One framed record: its index and header byte offset in the (uncompressed) stream.
-
-    With `read_records(..., skip_corrupt=True)` a corrupt record is yielded with `data=b""`
-    and `error` set to the ShardError, instead of being raised.
-    """
-
-    index: int
-    offset: int
-    data: bytes
-    error: ShardError | None = None
 
 
 def _gunzip(f) -> tuple[bytes, str | None]:
@@ -113,7 +88,7 @@ def _open_bytes(path: Path) -> tuple[bytes | mmap.mmap, str | None]:
 
 
 def read_records(path: str | os.PathLike, check_crc: bool = True,
-                 skip_corrupt: bool = False) -> Iterator[RawRecord]:
+                 skip_corrupt: bool = False, retries: int | None = None) -> Iterator[RawRecord]:
     """Yield every record of a TFRecord shard, checking both CRCs.
 
     Raises:
@@ -125,42 +100,23 @@ def read_records(path: str | os.PathLike, check_crc: bool = True,
     the next intact record (see the module docstring; the error says how many bytes were
     skipped). Record indices count the records found, corrupt ones included. An unreadable
     file still raises.
+
+    ``path`` may be an fsspec URL (``s3://``, ``gs://``, ...; ``file://`` is a local path):
+    the object is streamed (:mod:`womd_curation.tfstream`) with the same records and errors.
+    ``retries``: how often a dropped connection is retried (default: ``storage.RETRIES``
+    with ``skip_corrupt``, else none); a missing object or a 403 still raises.
     """
-    for record in _read_records(path, check_crc, resync=skip_corrupt):
+    if storage.is_url(path):
+        if retries is None:
+            retries = storage.RETRIES if skip_corrupt else 0
+        records = read_stream_records(str(path), check_crc, resync=skip_corrupt,
+                                      retries=retries)
+    else:
+        records = _read_records(storage.local_path(path), check_crc, resync=skip_corrupt)
+    for record in records:
         if record.error is not None and not skip_corrupt:
             raise record.error
         yield record
-
-
-def _header_at(buf, view: memoryview, pos: int, size: int) -> tuple[int | None, str | None]:
-    """(data length, None) if an intact header starts at pos, else (None, cause)."""
-    if size - pos < _HEADER.size:
-        return None, f"truncated record header ({size - pos} of 12 bytes)"
-    length, length_crc = _HEADER.unpack_from(buf, pos)
-    if masked_crc32c(view[pos:pos + 8]) != length_crc:
-        return None, "length CRC mismatch (corrupt header)"
-    if pos + _HEADER.size + length + _FOOTER.size > size:
-        return None, (f"truncated record: {length} data bytes announced, "
-                      f"{max(0, size - pos - _HEADER.size - _FOOTER.size)} present")
-    return length, None
-
-
-@functools.cache
-def _crc8_tables() -> tuple[int, np.ndarray]:
-    """CRC32C of 8-byte messages as table lookups: CRC is affine over GF(2) for a fixed
-    length, so crc(m) = crc(0^8) ^ T[0][m0] ^ ... ^ T[7][m7] with T[k][b] = crc(b at k) ^
-    crc(0^8). Returns (crc(0^8), T (8, 256) uint32)."""
-    zero = google_crc32c.value(bytes(8))
-    tables = np.zeros((8, 256), np.uint32)
-    for k in range(8):
-        for b in range(256):
-            m = bytearray(8)
-            m[k] = b
-            tables[k, b] = google_crc32c.value(bytes(m)) ^ zero
-    return zero, tables
-
-
-_RESYNC_BLOCK = 1 << 22  # candidate positions examined per numpy pass
 
 
 def _resync(buf, view: memoryview, start: int, size: int) -> int | None:
@@ -171,33 +127,15 @@ def _resync(buf, view: memoryview, start: int, size: int) -> int | None:
     with :func:`_crc8_tables`, equals the next 4 bytes; only those few get their data CRC
     checked. At most a few seconds per 100 MB of corrupt bytes, whatever they hold.
     """
-    zero, tables = _crc8_tables()
-    arr = np.frombuffer(buf, np.uint8)
     last = size - _HEADER.size - _FOOTER.size  # the last position a record can start at
-    for lo in range(start, last + 1, _RESYNC_BLOCK):
-        n = min(_RESYNC_BLOCK, last + 1 - lo)
-        w = arr[lo:lo + n + _HEADER.size - 1]
-        high = w[4:4 + n] | w[5:5 + n] | w[6:6 + n] | w[7:7 + n]
-        rest = (w[0:n] | w[1:1 + n] | w[2:2 + n] | w[3:3 + n] | w[8:8 + n] | w[9:9 + n]
-                | w[10:10 + n] | w[11:11 + n])
-        # (12 zero bytes are never a header: crc(0^8) is not 0; this skips zero-filled runs)
-        idx = np.flatnonzero((high == 0) & (rest != 0))
-        if not idx.size:
+    for cand in header_candidates(buf, start, last):
+        length, _ = _header_at(buf, view, cand, size)
+        if length is None:
             continue
-        crc = np.full(idx.size, zero, np.uint32)
-        for k in range(4):  # bytes 4..7 are zero: their table entries are 0
-            crc ^= tables[k][w[idx + k]]
-        masked = ((crc >> np.uint32(15)) | (crc << np.uint32(17))) + np.uint32(_MASK_DELTA)
-        stored = (w[idx + 8].astype(np.uint32) | (w[idx + 9].astype(np.uint32) << 8)
-                  | (w[idx + 10].astype(np.uint32) << 16) | (w[idx + 11].astype(np.uint32) << 24))
-        for cand in (idx[masked == stored] + lo).tolist():
-            length, _ = _header_at(buf, view, cand, size)
-            if length is None:
-                continue
-            start_data = cand + _HEADER.size
-            (data_crc,) = _FOOTER.unpack_from(buf, start_data + length)
-            if masked_crc32c(view[start_data:start_data + length]) == data_crc:
-                return cand
+        start_data = cand + _HEADER.size
+        (data_crc,) = _FOOTER.unpack_from(buf, start_data + length)
+        if masked_crc32c(view[start_data:start_data + length]) == data_crc:
+            return cand
     return None
 
 
@@ -281,3 +219,6 @@ def write_records(path: str | os.PathLike, records: Iterable[bytes], gzip_compre
         raw.close()
     os.replace(tmp, path)
     return count
+
+
+__all__ = ["RawRecord", "frame_record", "masked_crc32c", "read_records", "write_records"]
