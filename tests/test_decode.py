@@ -7,7 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from womd_curation.decode import _FastDecoder, decode_scenario, scenario_from_proto
+from womd_curation.decode import decode_scenario, scenario_from_proto
+from womd_curation.decode_wire import decode_wire
 from womd_curation.errors import DecodeError
 from womd_curation.proto import scenario_pb2 as pb
 from womd_curation.scenario import FeatureKind
@@ -35,7 +36,7 @@ def official(real_record_bytes):
 
 
 def test_real_sample_matches_official_schema_value_for_value(real_record_bytes, official):
-    ours = _FastDecoder(real_record_bytes).decode()  # the fast path itself, no fallback
+    ours = decode_wire(real_record_bytes)  # the fast path itself, no fallback
     assert ours.scenario_id == official.scenario_id == "637f20cafde22ff8"
     assert ours.current_time_index == official.current_time_index == 10
     assert ours.sdc_track_index == official.sdc_track_index == 82
@@ -213,7 +214,7 @@ def test_fast_path_handles_negative_and_large_varints():
     s.dynamic_map_states.add().lane_states.add(lane=2**20, state=4).stop_point.CopyFrom(
         pb.MapPoint(x=1.0, y=2.0, z=3.0))
     data = s.SerializeToString()
-    fast = _FastDecoder(data).decode()  # no fallback
+    fast = decode_wire(data)  # no fallback
     assert_same(fast, scenario_from_proto(s))
     assert fast.tracks.object_id.tolist() == [-7, 5, 300, 2**31 - 1]
     assert fast.sdc_track_index == -3 and fast.signals.lane.tolist() == [2**20]

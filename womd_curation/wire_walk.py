@@ -1,0 +1,318 @@
+"""The compiled kernel of `womd_curation.decode_wire`: one walk over a Scenario's wire bytes.
+
+`walk(buf, with_map, fill, sc, *outputs)` reads the record field by field, by tag, through
+every message the project decodes (Scenario, Track, ObjectState, MapFeature and its members,
+MapPoint, DynamicMapState, TrafficSignalLaneState, RequiredPrediction); every other field is
+skipped by its wire type. With `fill` False it only counts (into `sc`, the outputs may be
+empty); with `fill` True it writes into outputs of the counted sizes. 64-bit values are
+assembled as int64 and 32-bit ones as uint32 from their little-endian bytes (the caller
+reinterprets them as float64 / float32). A position of -1 returned anywhere means "decline":
+`sc[STATUS]` is set and the caller takes the reference path.
+
+Protobuf semantics kept: the last occurrence of an optional scalar wins, sub-messages that
+occur twice merge, packed and unpacked repeated scalars both append, a known field with an
+unexpected wire type is an unknown field, int32 values are the low 32 bits of the varint.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from womd_curation.wire_primitives import (_MAX_FIELDS, _SLOTS, _enum, _i64, _key, _kind_of,
+                                          _match, _packed, _sub, _u32, _varint)
+
+# Counter / scalar slots of `sc`.
+(NTS, NTRACK, NSTATE, NTTP, NOOI, NFEAT, NPT, NENTRY, NEXIT, NSTOPL, NSIG, NDYN, ID_START,
+ ID_END, CURRENT, SDC, STATUS, NSC) = range(18)
+# Message types on the walk's stack.
+(SCENARIO, TRACK, STATE, FEATURE, LANE, ROAD_LINE, ROAD_EDGE, STOP_SIGN, POLYGON, POINT,
+ DYNAMIC, LANE_STATE, SIGNAL_POINT, PREDICTION) = range(14)
+# FeatureKind code of a MapFeature member -> the member's message type.
+_MEMBER = (-1, LANE, ROAD_LINE, ROAD_EDGE, STOP_SIGN, POLYGON, POLYGON, POLYGON)
+_MAX_DEPTH = 8
+@njit(cache=True)
+def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, feats, pts, entry,
+         exits, stopl, sigi, sigp):
+    """Walk one Scenario; sc[STATUS] = 1 when declined (see the module docstring).
+
+    One loop over the fields of the message on top of an explicit stack (no calls in the
+    loop: a compiled call per point or state would cost more than reading it). `row` is the
+    output row the innermost message writes (track, state, feature, point, lane state or
+    prediction), `track` and `feat` those of the enclosing track and feature.
+    """
+    kind_at = np.zeros(_MAX_DEPTH, np.int64)
+    stop_at = np.zeros(_MAX_DEPTH, np.int64)
+    row_at = np.zeros(_MAX_DEPTH, np.int64)
+    depth, pos = 0, 0
+    kind_at[0], stop_at[0] = SCENARIO, len(buf)
+    track = feat = step = 0
+    member = 0  # FeatureKind of the current feature's oneof member (0: none yet)
+    stop_row = -1  # the current stop sign's position row (-1: none yet)
+    lay = np.zeros((3, _SLOTS, 2 + 2 * _MAX_FIELDS), np.int64)
+    learned = np.zeros(3, np.int64)  # layouts learned so far, per type
+    cur = np.zeros(2 + 2 * _MAX_FIELDS, np.int64)
+    learning = False
+    learn_t = learn_start = 0
+    ok = True
+    while ok:
+        lim = stop_at[depth]
+        if pos >= lim:
+            if pos != lim or depth == 0:
+                ok = pos == lim
+                break
+            if learning and cur[1]:  # the message just read: its layout, learned
+                slot = learned[learn_t] % _SLOTS
+                learned[learn_t] += 1
+                cur[0] = lim - learn_start
+                lay[learn_t, slot] = cur
+            learning = False
+            depth -= 1
+            continue
+        key_at = pos
+        num, wire, pos = _key(buf, pos, lim)
+        if pos < 0:
+            ok = False
+            break
+        m, row = kind_at[depth], row_at[depth]
+        if learning:  # a learnable layout: one-byte keys, fixed-size values
+            n = cur[1]
+            if (pos - key_at == 1 and wire != 2 and n < _MAX_FIELDS
+                    and (wire != 0 or (pos < lim and buf[pos] < 0x80))):
+                cur[2 + 2 * n], cur[3 + 2 * n] = key_at - learn_start, buf[key_at]
+                cur[1] = n + 1
+            else:
+                learning = False
+        if wire == 1 or wire == 5:
+            width = 8 if wire == 1 else 4
+            if pos + width > lim:
+                ok = False
+                break
+            if wire == 1:
+                if m == STATE and 2 <= num <= 4:
+                    if fill:
+                        st64[num - 2, row] = _i64(buf, pos)
+                elif m == POINT and num <= 3:
+                    if fill:
+                        pts[row, num - 1] = _i64(buf, pos)
+                elif m == SIGNAL_POINT and num <= 3:
+                    if fill:
+                        sigp[row, num - 1] = _i64(buf, pos)
+                elif m == SCENARIO and num == 1:
+                    if fill:
+                        stamps[sc[NTS]] = _i64(buf, pos)
+                    sc[NTS] += 1
+                elif m == LANE and num == 1 and fill:
+                    feats[feat, 3] = _i64(buf, pos)
+            elif m == STATE and 5 <= num <= 10 and fill:
+                st32[num - 5, row] = _u32(buf, pos)
+            pos += width
+        elif wire == 0:
+            v, pos = _varint(buf, pos, lim)
+            if pos < 0:
+                ok = False
+            elif m == STATE:
+                if num == 11 and fill:
+                    st8[row] = 1 if v != 0 else 0
+            elif m == TRACK:
+                if num == 2:
+                    v = _enum(v, 4)
+                    ok = v >= 0
+                if num <= 2 and fill:
+                    tracks[row, num - 1] = np.int64(np.int32(v))
+            elif m == SCENARIO:
+                if num == 6 or num == 10:
+                    sc[SDC if num == 6 else CURRENT] = np.int64(np.int32(v))
+                elif num == 4:
+                    if fill:
+                        ooi[sc[NOOI]] = np.int64(np.int32(v))
+                    sc[NOOI] += 1
+            elif m == FEATURE:
+                if num == 1 and fill:
+                    feats[row, 0] = v
+            elif m == LANE:
+                if num == 2:
+                    v = _enum(v, 3)
+                    ok = v >= 0
+                    if fill:
+                        feats[feat, 2] = v
+                elif num == 3 and fill:
+                    feats[feat, 4] = 1 if v != 0 else 0
+                elif num == 9 or num == 10:
+                    slot = NENTRY if num == 9 else NEXIT
+                    if fill and num == 9:
+                        entry[sc[slot]] = v
+                        feats[feat, 6] += 1
+                    elif fill:
+                        exits[sc[slot]] = v
+                        feats[feat, 7] += 1
+                    sc[slot] += 1
+            elif m == ROAD_LINE or m == ROAD_EDGE:
+                if num == 1:
+                    v = _enum(v, 8 if m == ROAD_LINE else 2)
+                    ok = v >= 0
+                    if fill:
+                        feats[feat, 2] = v
+            elif m == STOP_SIGN:
+                if num == 1:
+                    if fill:
+                        stopl[sc[NSTOPL]] = v
+                        feats[feat, 8] += 1
+                    sc[NSTOPL] += 1
+            elif m == LANE_STATE:
+                if num == 2:
+                    v = _enum(v, 8)
+                    ok = v >= 0
+                if num <= 2 and fill:
+                    sigi[row, num] = v
+            elif m == PREDICTION:
+                if num == 2:
+                    v = _enum(v, 2)
+                    ok = v >= 0
+                if num <= 2 and fill:
+                    ttp[row, num - 1] = np.int64(np.int32(v))
+        elif wire == 2:
+            start, sub = _sub(buf, pos, lim)
+            if sub < 0:
+                ok = False
+                break
+            pos = sub
+            child, child_row = -1, 0
+            if m == TRACK:
+                if num == 3:
+                    child, child_row = STATE, sc[NSTATE]
+                    sc[NSTATE] += 1
+                    if fill:
+                        for j in range(3):
+                            st64[j, child_row] = 0
+                        for j in range(6):
+                            st32[j, child_row] = 0
+                        st8[child_row] = 0
+                        tracks[track, 2] += 1
+            elif m == POINT or m == STATE or m == SIGNAL_POINT:
+                pass  # an unknown length-delimited field
+            elif m == LANE or m == ROAD_LINE or m == ROAD_EDGE or m == POLYGON:
+                if num == (8 if m == LANE else 1 if m == POLYGON else 2):
+                    child, child_row = POINT, sc[NPT]
+                    sc[NPT] += 1
+                    if fill:
+                        pts[child_row, 0] = pts[child_row, 1] = pts[child_row, 2] = 0
+                        feats[feat, 5] += 1
+                elif m == LANE and (num == 9 or num == 10):
+                    slot = NENTRY if num == 9 else NEXIT
+                    k0 = sc[slot]
+                    if num == 9:
+                        ok, sc[slot] = _packed(buf, start, sub, fill, entry, k0, False)
+                    else:
+                        ok, sc[slot] = _packed(buf, start, sub, fill, exits, k0, False)
+                    if fill:
+                        feats[feat, 6 if num == 9 else 7] += sc[slot] - k0
+            elif m == FEATURE:
+                k = _kind_of(num)
+                if k:
+                    ok = member == 0 or member == k  # two oneof members: declined
+                    member = k
+                    if fill:
+                        feats[feat, 1] = k
+                    if with_map:
+                        child, child_row = _MEMBER[k], row
+            elif m == STOP_SIGN:
+                if num == 2:
+                    if stop_row < 0:
+                        stop_row = sc[NPT]
+                        sc[NPT] += 1
+                        if fill:
+                            pts[stop_row, 0] = pts[stop_row, 1] = pts[stop_row, 2] = 0
+                            feats[feat, 5] += 1
+                    child, child_row = POINT, stop_row
+                elif num == 1:
+                    k0 = sc[NSTOPL]
+                    ok, sc[NSTOPL] = _packed(buf, start, sub, fill, stopl, k0, False)
+                    if fill:
+                        feats[feat, 8] += sc[NSTOPL] - k0
+            elif m == DYNAMIC:
+                if num == 1:
+                    child, child_row = LANE_STATE, sc[NSIG]
+                    sc[NSIG] += 1
+                    if fill:
+                        sigi[child_row, 0], sigi[child_row, 1], sigi[child_row, 2] = step, 0, 0
+                        sigp[child_row, 0] = sigp[child_row, 1] = sigp[child_row, 2] = 0
+            elif m == LANE_STATE:
+                if num == 3:
+                    child, child_row = SIGNAL_POINT, row
+            elif m == SCENARIO:
+                if num == 2:
+                    child = TRACK
+                    track = child_row = sc[NTRACK]
+                    sc[NTRACK] += 1
+                    if fill:
+                        tracks[track, 0] = tracks[track, 1] = tracks[track, 2] = 0
+                elif num == 8:
+                    child = FEATURE
+                    feat = child_row = sc[NFEAT]
+                    sc[NFEAT] += 1
+                    member, stop_row = 0, -1
+                    if fill:
+                        for j in range(9):
+                            feats[feat, j] = 0
+                elif num == 7:
+                    step = sc[NDYN]
+                    sc[NDYN] += 1
+                    if with_map:
+                        child = DYNAMIC
+                elif num == 11:
+                    child, child_row = PREDICTION, sc[NTTP]
+                    sc[NTTP] += 1
+                    if fill:
+                        ttp[child_row, 0] = ttp[child_row, 1] = 0
+                elif num == 5:
+                    sc[ID_START], sc[ID_END] = start, sub
+                elif num == 1:  # timestamps_seconds, packed
+                    if (sub - start) % 8:
+                        ok = False
+                    else:
+                        for p in range(start, sub, 8):
+                            if fill:
+                                stamps[sc[NTS]] = _i64(buf, p)
+                            sc[NTS] += 1
+                elif num == 4:
+                    ok, sc[NOOI] = _packed(buf, start, sub, fill, ooi, sc[NOOI], True)
+            if child == STATE or child == POINT or child == SIGNAL_POINT:
+                # No counts inside: the counting pass skips them, the filling pass reads
+                # them by a learned layout when one fits, else walks them (and learns).
+                t = 0 if child == STATE else 1 if child == POINT else 2
+                slot = _match(lay, t, buf, start, sub - start) if fill else -1
+                if not fill:
+                    child = -1
+                elif slot >= 0:
+                    child = -1
+                    for j in range(lay[t, slot, 1]):
+                        p = start + lay[t, slot, 2 + 2 * j] + 1
+                        tag = lay[t, slot, 3 + 2 * j]
+                        f, w = tag >> 3, tag & 7
+                        if t == 0:
+                            if w == 1 and 2 <= f <= 4:
+                                st64[f - 2, child_row] = _i64(buf, p)
+                            elif w == 5 and 5 <= f <= 10:
+                                st32[f - 5, child_row] = _u32(buf, p)
+                            elif w == 0 and f == 11:
+                                st8[child_row] = 1 if buf[p] != 0 else 0
+                        elif w == 1 and f <= 3:
+                            if t == 1:
+                                pts[child_row, f - 1] = _i64(buf, p)
+                            else:
+                                sigp[child_row, f - 1] = _i64(buf, p)
+                else:
+                    learning, learn_t, learn_start = True, t, start
+                    cur[1] = 0
+            if child >= 0:
+                if depth + 1 >= _MAX_DEPTH:
+                    ok = False
+                    break
+                depth += 1
+                kind_at[depth], stop_at[depth], row_at[depth] = child, sub, child_row
+                pos = start
+        else:  # groups (3, 4) and invalid wire types
+            ok = False
+    if not ok:
+        sc[STATUS] = 1
