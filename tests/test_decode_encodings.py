@@ -1,0 +1,111 @@
+"""The real sample re-encoded as other writers lay it out decodes on the fast path to the
+official decoding's values; a tf.Example record is named as such."""
+
+from __future__ import annotations
+
+import pytest
+
+from _reencode import parse, reencode, tf_example
+from test_decode import assert_same
+from womd_curation.decode import DecodeTally, decode_scenario, scenario_from_proto
+from womd_curation.decode_wire import decode_wire
+from womd_curation.errors import DecodeError
+from womd_curation.proto import scenario_pb2 as pb
+
+ENCODINGS = {
+    "reversed field order": dict(reverse=True),
+    "defaults dropped": dict(drop_defaults=True),
+    "unknown fields": dict(unknown=True),
+    "repeated scalars packed": dict(packed=True),
+    "repeated scalars unpacked": dict(packed=False),
+    "all at once": dict(reverse=True, drop_defaults=True, unknown=True, packed=True),
+}
+
+
+@pytest.fixture(scope="module")
+def schema():
+    """The official Scenario class where installed (the judge), else ours."""
+    try:
+        from waymo_open_dataset.protos import scenario_pb2
+    except ImportError:
+        return pb.Scenario
+    return scenario_pb2.Scenario
+
+
+@pytest.mark.parametrize("name", ENCODINGS)
+def test_reencoded_real_sample_decodes_on_the_fast_path_to_the_official_values(
+        name, real_record_bytes, schema):
+    data = reencode(real_record_bytes, pb.Scenario.DESCRIPTOR, **ENCODINGS[name])
+    assert data != real_record_bytes
+    official = schema.FromString(data)
+    expected = scenario_from_proto(official)
+    # the same values as the canonical encoding (presence and unknown fields aside)
+    assert_same(expected, scenario_from_proto(schema.FromString(real_record_bytes)))
+    assert_same(decode_wire(data), expected)  # no fallback
+    tally = DecodeTally()
+    assert_same(decode_scenario(data, tally=tally), expected)
+    assert tally == DecodeTally(fast=1, reference=0)
+    lite = decode_wire(data, with_map=False)
+    assert_same(lite.tracks, expected.tracks)
+
+
+def test_the_encodings_differ_as_named(real_record_bytes):
+    d = pb.Scenario.DESCRIPTOR
+    first = [n for n, _, _ in parse(real_record_bytes)]
+    rev = [n for n, _, _ in parse(reencode(real_record_bytes, d, reverse=True))]
+    assert rev == sorted(first, reverse=True) != first
+    assert len(reencode(real_record_bytes, d, drop_defaults=True)) < len(real_record_bytes)
+    packed = parse(reencode(real_record_bytes, d, packed=True))
+    assert [w for n, w, _ in packed if n == 1] == [2]  # 91 timestamps in one packed field
+    unpacked = parse(reencode(real_record_bytes, d, packed=False))
+    assert [w for n, w, _ in unpacked if n == 1] == [1] * 91
+
+
+def test_unknown_enum_value_and_two_oneof_members_take_the_reference_path():
+    s = pb.Scenario(scenario_id="e")
+    s.tracks.add(id=1, object_type=1).states.add(center_x=1.0, valid=True)
+    data = s.SerializeToString()
+    tally = DecodeTally()
+    # object_type 9 is not a Track.ObjectType: protobuf keeps it as an unknown field
+    odd = data.replace(b"\x10\x01", b"\x10\x09")
+    got = decode_scenario(odd, tally=tally)
+    assert_same(got, scenario_from_proto(pb.Scenario.FromString(odd)))
+    f = pb.Scenario(scenario_id="f")
+    f.map_features.add(id=1).lane.polyline.add(x=1.0)
+    road_edge = pb.MapFeature(road_edge=pb.RoadEdge(type=1)).SerializeToString()
+    feature = f.map_features[0].SerializeToString() + road_edge  # a second oneof member
+    two = pb.Scenario(scenario_id="f").SerializeToString() + b"\x42" + bytes([len(feature)]) \
+        + feature
+    assert_same(decode_scenario(two, tally=tally),
+                scenario_from_proto(pb.Scenario.FromString(two)))
+    assert tally == DecodeTally(fast=0, reference=2)
+
+
+def test_fields_repeated_or_merged_follow_protobuf(real_record_bytes):
+    # an optional scalar given twice: the last wins; a sub-message given twice: they merge
+    s = pb.Scenario(scenario_id="m", current_time_index=3)
+    stop = s.map_features.add(id=4).stop_sign
+    stop.position.x = 1.0
+    data = s.SerializeToString() + b"\x50\x07"  # current_time_index = 7 again, later
+    feature = pb.MapFeature(stop_sign=pb.StopSign(position=pb.MapPoint(y=2.0), lane=[5]))
+    body = feature.SerializeToString()
+    data += b"\x42" + bytes([len(body)]) + body
+    merged = pb.Scenario.FromString(data)
+    assert merged.current_time_index == 7
+    got = decode_wire(data)
+    assert_same(got, scenario_from_proto(merged))
+
+
+def test_a_womd_tf_example_record_is_named_with_the_format_to_use():
+    record = tf_example({"scenario/id": ["637f20cafde22ff8"], "state/x": [1.0, 2.0],
+                         "roadgraph_samples/xyz": [0.5, 1.5, 2.5], "state/id": [7, 8]})
+    with pytest.raises(DecodeError) as e:
+        decode_scenario(record, path="x.tfrecord", offset=0, record_index=0)
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith("x.tfrecord record 0 at byte 0: ")
+    assert "tf.Example" in msg and "scenario shards" in msg and "'scenario/id'" in msg
+    with pytest.raises(Exception):
+        pb.Scenario.FromString(record)  # what the user saw before: "Wire format was corrupt"
+    other = tf_example({"image/encoded": ["abc"]})
+    with pytest.raises(DecodeError, match=r"a tf\.Example record .*'image/encoded'"):
+        decode_scenario(other)
