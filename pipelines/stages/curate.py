@@ -20,7 +20,7 @@ from pipelines.config import ConfigError
 from pipelines.execution import run_tasks
 from pipelines.stages.base import RunContext, StageError, build_artifact
 from womd_curation.curation import CurationConfig, curate_scenario
-from womd_curation.decode import decode_scenario
+from womd_curation.decode import DecodeTally, decode_scenario
 from womd_curation.errors import DecodeError, ShardError
 from womd_curation.sources import WOMD_SPLITS, find_split_shards
 from womd_curation.tfrecord import read_records
@@ -28,6 +28,8 @@ from womd_curation.tfrecord import read_records
 STAGE = "curate"
 SCHEMA_VERSION = 1
 REPORT_FILE = "curation.parquet"
+# Schema metadata of a shard's partial table: its records the reference decoder read.
+REFERENCE_KEY = b"reference_path_records"
 
 SCHEMA = pa.schema([
     ("split", pa.string()),
@@ -60,8 +62,10 @@ class ShardTask:
 
 
 def curate_shard(task: ShardTask, config: dict, on_error: str) -> pa.Table:
-    """The report rows of one shard, in record order (a Dask task: pure, picklable)."""
+    """The report rows of one shard, in record order (a Dask task: pure, picklable); the
+    number of records that took the reference decoder is the table's REFERENCE_KEY metadata."""
     cfg = CurationConfig(**config)
+    tally = DecodeTally()
     rows: list[dict] = []
     for raw in read_records(task.path, skip_corrupt=on_error == "skip"):
         where = {"split": task.split, "shard": task.shard, "record_index": raw.index,
@@ -71,14 +75,20 @@ def curate_shard(task: ShardTask, config: dict, on_error: str) -> pa.Table:
             continue
         try:
             scenario = decode_scenario(raw.data, path=task.path, offset=raw.offset,
-                                       record_index=raw.index, with_map=False)
+                                       record_index=raw.index, with_map=False, tally=tally)
         except DecodeError as e:
             if on_error != "skip":
                 raise
             rows.append(where | _corrupt(e.cause))
             continue
         rows.extend(where | row for row in curate_scenario(scenario, cfg))
-    return pa.Table.from_pylist(rows, schema=SCHEMA)
+    return pa.Table.from_pylist(rows, schema=SCHEMA.with_metadata(
+        {REFERENCE_KEY: str(tally.reference).encode()}))
+
+
+def reference_path_records(table: pa.Table) -> int:
+    """Records of a partial table that took the reference decoder (0 for older partials)."""
+    return int((table.schema.metadata or {}).get(REFERENCE_KEY, b"0"))
 
 
 def _corrupt(cause: str) -> dict:
@@ -149,10 +159,12 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
 
         run_tasks(STAGE, curate_shard, tasks, keys, writer.has_partial, commit, ctx.execution,
                   config=config, on_error=ctx.on_error)
-        table = pa.concat_tables([read_ipc(writer.read_partial_bytes(k)) for k in keys])
+        parts = [read_ipc(writer.read_partial_bytes(k)) for k in keys]
+        slow = sum(reference_path_records(p) for p in parts)
+        table = pa.concat_tables([p.replace_schema_metadata(None) for p in parts])
         _fail_on_corrupt(ctx, table, tasks)  # partials resumed from a --on-error skip run
         pq.write_table(table, writer.out_dir / REPORT_FILE, compression="zstd")
-        return _counts(table)
+        return _counts(table) | {"reference_path_records": slow}
 
     manifest, hit = build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build,
                                    extra={"input_root": str(root.resolve()),

@@ -33,9 +33,10 @@ from pipelines.artifacts import ArtifactWriter, Manifest
 from pipelines.config import ConfigError
 from pipelines.execution import run_tasks
 from pipelines.stages import curate
-from pipelines.stages.curate import ipc_bytes, read_ipc
+from pipelines.stages.curate import REFERENCE_KEY, ipc_bytes, read_ipc, reference_path_records
 from pipelines.stages.base import RunContext, StageError, build_artifact
-from womd_curation.decode import decode_scenario
+from womd_curation import storage
+from womd_curation.decode import DecodeTally, decode_scenario
 from womd_curation.tfrecord import read_records
 
 STAGE = "features"
@@ -58,9 +59,12 @@ class FeatureTask:
     egos: tuple[int, ...]
 
 
-def features_shard(task: FeatureTask, config: dict) -> tuple[dict[str, np.ndarray], list[dict]]:
-    """Samples of one shard: stacked arrays (n, ...) and their index rows (a Dask task)."""
+def features_shard(task: FeatureTask, config: dict
+                   ) -> tuple[dict[str, np.ndarray], list[dict], int]:
+    """Samples of one shard: stacked arrays (n, ...), their index rows, and the number of
+    records the reference decoder read (a Dask task)."""
     cfg = FeatureConfig.from_mapping(config)
+    tally = DecodeTally()
     wanted: dict[int, list[int]] = {}
     for record, ego in zip(task.records, task.egos):
         wanted.setdefault(record, []).append(ego)
@@ -74,7 +78,7 @@ def features_shard(task: FeatureTask, config: dict) -> tuple[dict[str, np.ndarra
             raise StageError(f"{raw.error} (a kept record of the curation report: was the "
                              f"shard changed after curation?)")
         scenario = decode_scenario(raw.data, path=task.path, offset=raw.offset,
-                                   record_index=raw.index)
+                                   record_index=raw.index, tally=tally)
         where = f"{task.path} record {raw.index} at byte {raw.offset}"
         try:
             scene = prepare_scene(scenario, cfg)
@@ -99,7 +103,7 @@ def features_shard(task: FeatureTask, config: dict) -> tuple[dict[str, np.ndarra
     specs = sample_arrays(cfg)
     arrays = {s.name: (np.stack([x[s.name] for x in samples]) if samples
                        else np.zeros((0, *s.shape), s.dtype)) for s in specs}
-    return arrays, rows
+    return arrays, rows, tally.reference
 
 
 def _check_finite(sample: dict[str, np.ndarray], where: str) -> None:
@@ -121,12 +125,12 @@ def _load_npz(data: bytes) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
-def plan_tasks(report: pl.DataFrame, input_root: Path) -> list[FeatureTask]:
+def plan_tasks(report: pl.DataFrame, input_root: Path | str) -> list[FeatureTask]:
     """One task per shard of the report (in report order), with its kept (record, ego) pairs."""
     kept = (report.filter(pl.col("kept")).group_by("split", "shard", maintain_order=True)
             .agg("record_index", "ego_track_index"))
     pairs = {(split, shard): (records, egos) for split, shard, records, egos in kept.iter_rows()}
-    return [FeatureTask(split, shard, str(input_root / shard),
+    return [FeatureTask(split, shard, storage.join(str(input_root), shard),
                         *(tuple(v) for v in pairs.get((split, shard), ((), ()))))
             for split, shard in report.select("split", "shard").unique(maintain_order=True)
             .iter_rows()]
@@ -138,8 +142,9 @@ def _chunk_rows(spec, samples_per_chunk: int) -> int:
 
 
 def _write_store(writer: ArtifactWriter, tasks: list[FeatureTask], keys: list[str],
-                 cfg: FeatureConfig) -> pl.DataFrame:
-    """Stream the partials into samples.zarr; return the sample index."""
+                 cfg: FeatureConfig) -> tuple[pl.DataFrame, int]:
+    """Stream the partials into samples.zarr; return the sample index and the number of
+    records the reference decoder read."""
     specs = sample_arrays(cfg)
     root = zarr.open_group(writer.out_dir / STORE, mode="w")
     root.attrs["sample_schema_version"] = SAMPLE_SCHEMA_VERSION
@@ -156,9 +161,12 @@ def _write_store(writer: ArtifactWriter, tasks: list[FeatureTask], keys: list[st
                 chunks=(min(max(sizes[split], 1), _chunk_rows(s, cfg.samples_per_chunk)),
                         *s.shape), compressors=_CODEC, fill_value=0)
     index, filled = [], Counter()
+    slow = 0
     for task, key in zip(tasks, keys):
         shard_arrays = _load_npz(writer.read_partial_bytes(f"{key}.npz"))
-        rows = read_ipc(writer.read_partial_bytes(f"{key}.rows")).to_pylist()
+        table = read_ipc(writer.read_partial_bytes(f"{key}.rows"))
+        slow += reference_path_records(table)
+        rows = table.to_pylist()
         start = filled[task.split]
         n = len(rows)
         for s in specs:
@@ -168,9 +176,10 @@ def _write_store(writer: ArtifactWriter, tasks: list[FeatureTask], keys: list[st
             index.append({"sample_id": f"{row['scenario_id']}-{row['ego_object_id']}",
                           "split": task.split, "sample_index": start + i} | row)
         filled[task.split] += n
-    return pl.DataFrame(index, schema_overrides={"sample_index": pl.Int64}) if index else \
+    frame = pl.DataFrame(index, schema_overrides={"sample_index": pl.Int64}) if index else \
         pl.DataFrame(schema={"sample_id": pl.String, "split": pl.String,
                              "sample_index": pl.Int64})
+    return frame, slow
 
 
 def check_config(config: dict) -> FeatureConfig:
@@ -190,12 +199,12 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
         raise StageError(f"features needs egos valid at the current step, but {upstream.ref} "
                          f"was curated with curate.require_valid_at_current=false; curate "
                          f"with it true (or pass --from curate@FINGERPRINT)")
-    input_root = Path(upstream.extra["input_root"])
+    input_root = upstream.extra["input_root"]  # a folder, or an object-store URL
     report = pl.read_parquet(ctx.store.path(curate.STAGE, upstream.fingerprint)
                              / curate.REPORT_FILE)
     tasks = plan_tasks(report, input_root)
     for t in tasks:
-        if not Path(t.path).is_file():
+        if not storage.is_url(t.path) and not Path(t.path).is_file():  # URLs: the task says
             raise StageError(f"{t.path}: shard of {upstream.ref} not found "
                              f"(moved since curation?)")
     inputs = {curate.STAGE: upstream.fingerprint}
@@ -203,15 +212,17 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
 
     def build(writer: ArtifactWriter) -> dict:
         def commit(key: str, result) -> int:
-            arrays, rows = result
+            arrays, rows, slow = result
             writer.write_partial_bytes(f"{key}.npz", _npz_bytes(arrays))
-            writer.write_partial_bytes(f"{key}.rows", ipc_bytes(pa.Table.from_pylist(rows)))
+            table = pa.Table.from_pylist(rows)
+            writer.write_partial_bytes(f"{key}.rows", ipc_bytes(table.replace_schema_metadata(
+                {REFERENCE_KEY: str(slow).encode()})))
             return len(rows)
 
         run_tasks(STAGE, features_shard, tasks, keys,
                   lambda k: writer.has_partial(f"{k}.rows"), commit, ctx.execution,
                   config=config)
-        index = _write_store(writer, tasks, keys, cfg)
+        index, slow = _write_store(writer, tasks, keys, cfg)
         pq.write_table(index.to_arrow(), writer.out_dir / INDEX_FILE, compression="zstd")
         store_bytes = sum(f.stat().st_size for f in (writer.out_dir / STORE).rglob("*")
                           if f.is_file())
@@ -223,7 +234,8 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
                 "samples_by_split": dict(sorted(Counter(index["split"].to_list()).items())),
                 "maneuvers": maneuvers, "store_bytes": store_bytes,
                 "bytes_per_sample": round(store_bytes / n, 1) if n else 0,
-                "store_to_input_ratio": round(store_bytes / input_bytes, 5) if input_bytes else 0}
+                "store_to_input_ratio": round(store_bytes / input_bytes, 5) if input_bytes else 0,
+                "reference_path_records": slow}
 
     return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
 
