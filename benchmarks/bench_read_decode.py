@@ -1,11 +1,15 @@
 """TFRecord read throughput (CRC on) and Scenario decode latency.
 
-    python benchmarks/bench_read_decode.py [--mb 512] [--repeats 5] [--synthetic 20]
+    python benchmarks/bench_read_decode.py [--mb 512] [--repeats 15] [--synthetic 20]
+                                           [--input DIR]
 
 Prints a table of medians. Reading is measured from the page cache (the shard is read once
 before timing). Decode is measured per record on one core: the fast path, the reference path
 (attribute access on the parsed message), and protobuf's parse alone for scale, on the real
-WOMD sample (shared/womd_samples, when present) and on synthetic WOMD-sized records.
+WOMD sample (shared/womd_samples, when present), on the records of the shards in `--input`
+and on synthetic WOMD-sized records. Each record is also re-encoded as other writers lay it
+out (fields in descending order, defaults dropped, unknown fields, repeated scalars packed;
+tests/_reencode.py) and the fast path timed on it, with the ratio to the canonical encoding.
 """
 
 from __future__ import annotations
@@ -16,12 +20,21 @@ import tempfile
 import time
 from pathlib import Path
 
-from womd_curation.decode import decode_scenario, scenario_from_proto
+import sys
+
+from womd_curation.decode import DecodeTally, decode_scenario, scenario_from_proto
 from womd_curation.proto import scenario_pb2 as pb
 from womd_curation.tfrecord import read_records, write_records
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "womd_samples" / \
     "motion_data_one_scenario.tfrecord"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from _reencode import reencode  # noqa: E402  (the tests' re-encoder, shared)
+
+ENCODINGS = {"reversed field order": dict(reverse=True),
+             "defaults dropped": dict(drop_defaults=True),
+             "unknown fields": dict(unknown=True),
+             "packed repeated": dict(packed=True)}
 
 
 def _median_ms(fn, data: bytes, repeats: int) -> float:
@@ -65,6 +78,17 @@ def decode_rows(name: str, records: list[bytes], repeats: int) -> list[tuple]:
         per_record = [_median_ms(fn, d, repeats) for d in records]
         rows.append((name, label, statistics.median(per_record), len(records),
                      statistics.median(len(d) for d in records) / 1e6))
+    canonical = rows[0][2]
+    for label, options in ENCODINGS.items():
+        variant = [reencode(d, pb.Scenario.DESCRIPTOR, **options) for d in records]
+        tally = DecodeTally()
+        for d in variant:
+            decode_scenario(d, tally=tally)
+        per_record = [_median_ms(decode_scenario, d, repeats) for d in variant]
+        ms = statistics.median(per_record)
+        rows.append((name, f"fast, {label}", ms, len(records),
+                     statistics.median(len(d) for d in variant) / 1e6,
+                     f"{ms / canonical:.2f}x canonical, {tally.reference} on reference path"))
     return rows
 
 
@@ -73,10 +97,21 @@ def main() -> None:
     ap.add_argument("--mb", type=int, default=512, help="size of the shard read back")
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--synthetic", type=int, default=20, help="synthetic real-size records")
+    ap.add_argument("--input", type=Path, help="a folder of real shards to measure too")
+    ap.add_argument("--max-records", type=int, default=50, help="records read from --input")
     args = ap.parse_args()
     sources: list[tuple[str, list[bytes]]] = []
     if REAL.is_file():
         sources.append(("real WOMD sample", [r.data for r in read_records(REAL)]))
+    if args.input:
+        from womd_curation.sources import find_shards
+
+        found: list[bytes] = []
+        for shard in find_shards(str(args.input)):
+            found += [r.data for r in read_records(shard)][:args.max_records - len(found)]
+            if len(found) >= args.max_records:
+                break
+        sources.append((f"{args.input.name}/", found))
     try:
         from womd_curation.synthetic import SyntheticConfig, make_scenario
 
@@ -86,10 +121,11 @@ def main() -> None:
             for i in range(args.synthetic)]))
     except ImportError:
         pass
-    print(f"{'records':<22} {'decoder':<30} {'median ms':>10} {'n':>4} {'MB/rec':>7}")
+    print(f"{'records':<22} {'decoder':<34} {'median ms':>10} {'n':>4} {'MB/rec':>7}")
     for name, records in sources:
         for row in decode_rows(name, records, args.repeats):
-            print(f"{row[0]:<22} {row[1]:<30} {row[2]:>10.2f} {row[3]:>4} {row[4]:>7.2f}")
+            note = f"  {row[5]}" if len(row) > 5 else ""
+            print(f"{row[0]:<22} {row[1]:<34} {row[2]:>10.2f} {row[3]:>4} {row[4]:>7.2f}{note}")
     rate, size = bench_read(sources[-1][1], args.mb, max(3, args.repeats // 3))
     print(f"\nTFRecord read, CRC on, page cache: {rate:.2f} GB/s (median, {size:.0f} MB shard)")
 
