@@ -2,6 +2,11 @@
 and driver memory against the number of shards.
 
     python benchmarks/bench_stages.py [--scenarios-per-shard 50] [--shards 4] [--repeats 3]
+                                      [--input DIR] [--per-core-only]
+
+`--input DIR` measures a folder of real shards instead of generated ones (per core only).
+The statistics of the measured records (tracks, map features, map points per scenario) are
+printed first, so synthetic and real inputs can be compared.
 
 Per-core numbers run the stage's shard task in this process (read + CRC + decode + filters,
 and for features also extraction), so they exclude Dask; the scaling rows run the whole
@@ -30,7 +35,33 @@ DEFAULT_CURATE = {"min_displacement_m": 1.0, "max_consecutive_invalid": 4, "ego"
                   "require_valid_at_current": True}
 
 
-def per_core(shards_root: Path, repeats: int) -> dict:
+def record_stats(shards_root: Path) -> str:
+    """min / median / max of tracks, map features and map points per scenario, and the number
+    of records the reference decoder read."""
+    import numpy as np
+
+    from womd_curation.decode import DecodeTally, decode_scenario
+    from womd_curation.tfrecord import read_records
+
+    _, tasks = plan_tasks(str(shards_root), None)
+    tally = DecodeTally()
+    stats = []
+    for task in tasks:
+        for r in read_records(task.path):
+            s = decode_scenario(r.data, tally=tally)
+            stats.append((s.num_tracks, s.num_map_features, len(s.map_features.points),
+                          len(r.data) / 1e6))
+    a = np.array(stats)
+    lines = [f"{len(a)} records; per scenario: min / median / max"]
+    for k, name in enumerate(("tracks", "map features", "map points", "MB")):
+        lo, mid, hi = np.min(a[:, k]), np.median(a[:, k]), np.max(a[:, k])
+        fmt = ".2f" if name == "MB" else ".0f"
+        lines.append(f"  {name:<13} {lo:>8{fmt}} {mid:>8{fmt}} {hi:>8{fmt}}")
+    lines.append(f"  records on the reference decoder: {tally.reference}")
+    return "\n".join(lines)
+
+
+def per_core(shards_root: Path, repeats: int, ego: str = "sdc") -> dict:
     from pipelines.config import load_config
 
     features_cfg = load_config()["features"]
@@ -38,7 +69,7 @@ def per_core(shards_root: Path, repeats: int) -> dict:
     rates = {"curate": [], "features": []}
     for _ in range(repeats):
         t = time.perf_counter()
-        tables = [curate_shard(task, DEFAULT_CURATE, "fail") for task in tasks]
+        tables = [curate_shard(task, DEFAULT_CURATE | {"ego": ego}, "fail") for task in tasks]
         n = sum(tb.num_rows for tb in tables)
         rates["curate"].append(n / (time.perf_counter() - t))
     from pipelines.stages.features import FeatureTask
@@ -118,24 +149,38 @@ def main() -> None:
     ap.add_argument("--scenarios-per-shard", type=int, default=100)
     ap.add_argument("--shards", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--input", type=Path, help="a folder of real shards (per-core rows only)")
+    ap.add_argument("--ego", default="sdc", choices=("sdc", "tracks_to_predict"))
+    ap.add_argument("--per-core-only", action="store_true",
+                    help="skip the cluster scaling and memory rows")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        n = args.scenarios_per_shard * args.shards
-        shards = work / "shards" / "training"
-        t = time.perf_counter()
-        paths = generate_shards(shards, SyntheticConfig(num_scenarios=n, num_shards=args.shards,
-                                                        seed=0, size="real"))
-        gen = time.perf_counter() - t
-        mb = sum(p.stat().st_size for p in paths) / 1e6
-        print(f"{n} WOMD-sized synthetic scenarios in {args.shards} shards, {mb:.0f} MB "
-              f"(generated in {gen:.0f} s)\n")
-        core = per_core(shards, args.repeats)
+        if args.input:
+            shards = args.input
+            print(f"shards of {args.input}")
+        else:
+            n = args.scenarios_per_shard * args.shards
+            shards = work / "shards" / "training"
+            t = time.perf_counter()
+            paths = generate_shards(shards, SyntheticConfig(
+                num_scenarios=n, num_shards=args.shards, seed=0, size="real"))
+            gen = time.perf_counter() - t
+            mb = sum(p.stat().st_size for p in paths) / 1e6
+            print(f"{n} WOMD-sized synthetic scenarios in {args.shards} shards, {mb:.0f} MB "
+                  f"(generated in {gen:.0f} s)")
+        print(record_stats(shards) + "\n")
+        core = per_core(shards, args.repeats, args.ego)
+        if not core["kept"]:
+            print("no scenario kept: nothing for features to measure (try --ego tracks_to_predict)")
+            return
         print(f"{'per core (in-process shard tasks)':<44} {'scenarios/s':>12}")
         print(f"{'curate: read + CRC + decode + filters':<44} {core['curate_per_core']:>12.0f}")
         print(f"{'features: read + decode + extract (kept)':<44} {core['features_per_core']:>12.0f}")
         both = 1 / (1 / core["curate_per_core"] + 1 / core["features_per_core"])
         print(f"{'curate + features, per kept scenario':<44} {both:>12.0f}")
+        if args.input or args.per_core_only:
+            return
         sc = scaling(shards.parent, work, args.repeats)
         print(f"\n{'whole stage, running cluster':<30} {'1 worker s':>11} {'2 workers s':>12} "
               f"{'speed-up':>9}")
