@@ -13,6 +13,7 @@ from pipelines.config import ConfigError, load_config
 from pipelines.execution import Execution, shared_clients
 from pipelines.stages import STAGES
 from pipelines.stages.base import RunContext, StageError
+from womd_curation import storage
 from womd_curation.errors import WomdError
 
 log = logging.getLogger("pipelines")
@@ -20,12 +21,14 @@ DATA_STAGES = ["curate", "features", "stats", "pca", "latents"]
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--input", help="a shard, a folder of shards (or of split folders), or a glob")
+    p.add_argument("--input", help="a shard, a folder of shards (or of split folders), or a "
+                   "glob; or an fsspec URL of the same (s3://, gs://, ...)")
     p.add_argument("--split", help="split name for a folder of shards (default: the folder name)")
     p.add_argument("--config", help="a TOML file overriding pipeline.toml")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="STAGE.KEY=VALUE",
                    help="override one config value (repeatable)")
-    p.add_argument("--artifacts", help="artifact store root (default: run.artifacts_root)")
+    p.add_argument("--artifacts", help="artifact store root, a POSIX path (default: "
+                   "run.artifacts_root)")
     p.add_argument("--workers", type=_non_negative,
                    help="Dask LocalCluster workers (default: run.workers; 0 = cores)")
     p.add_argument("--scheduler", help="address of an existing Dask scheduler, tcp://HOST:PORT")
@@ -114,7 +117,12 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _store(args: argparse.Namespace, config: dict) -> ArtifactStore:
-    return ArtifactStore(Path(args.artifacts or config["run"]["artifacts_root"]))
+    root = args.artifacts or config["run"]["artifacts_root"]
+    if storage.is_url(root):
+        raise StageError(f"artifact store {storage.redact(root)}: must be a POSIX filesystem "
+                         f"path (local or shared), not object storage: an artifact is "
+                         f"committed by an atomic rename, which object stores do not have")
+    return ArtifactStore(Path(storage.local_path(root)))
 
 
 def _context(args: argparse.Namespace) -> RunContext:

@@ -129,6 +129,40 @@ class Progress:
             self.bar.close()
 
 
+def map_tasks(label: str, fn: Callable[[Any], Any], items: Sequence[Any],
+               execution: Execution) -> list[Any]:
+    """``[fn(item) for item in items]`` as Dask tasks (in item order); the first error raises."""
+    if not items:
+        return []
+    with dask_client(execution) as client:
+        from distributed import KilledWorker
+
+        futures = client.map(fn, list(items), key=[f"{label}-{i}-{os.getpid()}-{time.time_ns()}"
+                                                    for i in range(len(items))], pure=False)
+        try:
+            return client.gather(futures)
+        except KilledWorker:
+            raise RuntimeError(f"{label}: every Dask worker that ran a task died (out of "
+                               f"memory or killed)") from None
+        finally:
+            client.cancel(futures)
+
+
+def input_hasher(execution: Execution, remote: bool) -> Callable[[list[str]], list[str]] | None:
+    """How raw input digests are computed: as Dask tasks where the inputs are (on the
+    workers) with ``--scheduler``, and always for object URLs, so that the driver reads only
+    metadata; None (the driver hashes local files itself, with threads) otherwise."""
+    if not (execution.scheduler or remote):
+        return None
+    from pipelines.artifacts.digests import sha256_input
+
+    def hasher(paths: list[str]) -> list[str]:
+        log.info("digest: hashing %d inputs on the Dask workers", len(paths))
+        return map_tasks("digest", sha256_input, paths, execution)
+
+    return hasher
+
+
 def run_tasks(label: str, fn: Callable[..., Any], items: Sequence[Any], keys: Sequence[str],
               done: Callable[[str], bool], commit: Callable[[str, Any], int],
               execution: Execution, **params: Any) -> int:

@@ -8,6 +8,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from womd_curation import storage
 from womd_curation.decode import decode_scenario
 from womd_curation.errors import NoShardsError, ShardError
 from womd_curation.scenario import Scenario
@@ -36,10 +37,14 @@ def _is_shard(path: Path) -> bool:
 def find_shards(spec: str | os.PathLike) -> list[Path]:
     """The shards named by a file, a folder (searched recursively) or a glob, sorted.
 
+    An fsspec URL (``s3://``, ``gs://``, ...) gives shard URLs (str) instead of Paths.
+
     Raises:
         NoShardsError: nothing matches.
     """
-    spec = str(spec)
+    if storage.is_url(spec):
+        return [u for v in find_url_split_shards(str(spec))[1].values() for u in v]
+    spec = storage.local_path(spec)
     path = Path(spec)
     if path.is_file():
         return [path]
@@ -61,8 +66,11 @@ def find_split_shards(spec: str | os.PathLike, split: str | None = None) -> dict
 
     A folder whose subfolders are WOMD splits (`training/`, `validation/`, `testing/`) gives
     one entry per split present; anything else is one split, named by `split` or else by
-    the folder (or the shard's folder) it is in.
+    the folder (or the shard's folder) it is in. A URL: see :func:`find_url_split_shards`.
     """
+    if storage.is_url(spec):
+        return find_url_split_shards(str(spec), split)[1]
+    spec = storage.local_path(spec)
     path = Path(spec)
     if path.is_dir() and split is None:
         subsplits = {s: path / s for s in WOMD_SPLITS if (path / s).is_dir()}
@@ -72,6 +80,41 @@ def find_split_shards(spec: str | os.PathLike, split: str | None = None) -> dict
     if split is None:
         split = (path if path.is_dir() else shards[0].parent).resolve().name or "default"
     return {split: shards}
+
+
+def _is_shard_name(name: str) -> bool:
+    return ".tfrecord" in name and not name.startswith((".", "_"))
+
+
+def find_url_split_shards(url: str, split: str | None = None) -> tuple[str, dict[str, list[str]]]:
+    """The input root URL and the shard URLs by split of an object, a prefix or a glob in
+    object storage: the rules of :func:`find_split_shards` (a prefix whose sub-prefixes are
+    WOMD splits gives one entry per split present). Only the listing is read.
+
+    Raises:
+        NoShardsError: nothing matches, or the listing fails (missing bucket, 403), naming
+            the URL.
+    """
+    objects = storage.list_objects(url)
+    base = url.rstrip("/")
+    shards = sorted(u for u in objects if _is_shard_name(u.rsplit("/", 1)[-1]))
+    name = storage.redact(url)
+    if base in objects and not storage.has_magic(base):  # one object
+        if not shards:
+            raise NoShardsError(f"{name}: not a TFRecord shard ({SHARD_PATTERN})")
+        root = base.rsplit("/", 1)[0]
+        return root, {split or root.rsplit("/", 1)[-1] or "default": shards}
+    if not shards:
+        raise NoShardsError(f"{name}: no TFRecord shards ({SHARD_PATTERN}) found")
+    if storage.has_magic(base):
+        root = shards[0].rsplit("/", 1)[0]
+        return root, {split or root.rsplit("/", 1)[-1] or "default": shards}
+    if split is None:
+        subsplits = {s: [u for u in shards if u.startswith(f"{base}/{s}/")] for s in WOMD_SPLITS}
+        subsplits = {s: v for s, v in subsplits.items() if v}
+        if subsplits:
+            return base, subsplits
+    return base, {split or base.rsplit("/", 1)[-1] or "default": shards}
 
 
 def iter_shard(shard: str | os.PathLike) -> Iterator[ScenarioRecord]:
@@ -93,5 +136,6 @@ def iter_scenarios(spec: str | os.PathLike) -> Iterator[ScenarioRecord]:
         yield from iter_shard(shard)
 
 
-__all__ = ["ScenarioRecord", "ShardError", "find_shards", "find_split_shards", "iter_shard",
+__all__ = ["ScenarioRecord", "ShardError", "find_shards", "find_split_shards",
+           "find_url_split_shards", "iter_shard",
            "iter_scenarios"]

@@ -86,6 +86,10 @@ def filesystem(url: str) -> tuple[Any, str]:
                             f"({'' if known else 'unknown protocol; '}{hint}; {e})") from None
 
 
+def has_magic(path: str) -> bool:
+    return any(c in path for c in "*?[")
+
+
 def url_of(fs: Any, path: str) -> str:
     """The URL of a path inside ``fs`` (``fs.unstrip_protocol``)."""
     return fs.unstrip_protocol(path)
@@ -223,16 +227,19 @@ def list_objects(url: str) -> dict[str, dict[str, Any]]:
     fs, path = filesystem(url)
     try:
         fs.invalidate_cache()  # a listing is always fresh: it decides the fingerprint
-        if fs.isfile(path):
+        if has_magic(path):
+            found = fs.glob(path, detail=True)
+        elif fs.isfile(path):
             return {url_of(fs, path): fs.info(path)}
-        found = fs.find(path, detail=True)
+        else:
+            found = fs.find(path, detail=True)
     except Exception as e:  # noqa: BLE001
         raise NoShardsError(f"{redact(url)}: {describe_error(e)}") from None
-    if not found and not fs.exists(path):
+    if not found and not has_magic(path) and not fs.exists(path):
         raise NoShardsError(f"{redact(url)}: no such object, prefix or bucket")
     return {url_of(fs, p): info for p, info in found.items() if info.get("type") != "directory"}
 
 
 __all__ = ["BACKOFF_S", "CHUNK_BYTES", "ChunkReader", "ConnectionLost", "RETRIES", "describe_error",
-           "filesystem", "is_retryable", "is_url", "join", "list_objects", "local_path",
+           "filesystem", "has_magic", "is_retryable", "is_url", "join", "list_objects", "local_path",
            "object_info", "redact"]

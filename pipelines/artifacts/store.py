@@ -8,7 +8,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from pipelines.artifacts.digests import DIGEST_CACHE_NAME, describe_files
+from pipelines.artifacts.digests import DIGEST_CACHE_NAME, Hasher, describe_files
 from pipelines.artifacts.errors import ArtifactError, ArtifactNotFoundError
 from pipelines.artifacts.fingerprints import FP_RE, PREFIX_RE, STAGE_RE, check_stage, fingerprint, sha256_file
 from pipelines.artifacts.fsutil import scan_files, storage_error
@@ -189,14 +189,16 @@ class ArtifactStore:
                 for s in self.stages() for fp in self._candidates(s)}
 
     def describe_inputs(self, paths: Iterable[str | os.PathLike[str]], *,
-                        base: str | os.PathLike[str] | None = None) -> list[dict[str, Any]]:
-        """:func:`describe_files` with the store's digest cache (re-reads only changed files)."""
+                        base: str | os.PathLike[str] | None = None,
+                        hasher: Hasher | None = None) -> list[dict[str, Any]]:
+        """:func:`describe_files` with the store's digest cache (re-reads only changed files);
+        ``hasher`` computes the digests that must be computed (e.g. on Dask workers)."""
         cache: Path | None = self.root / DIGEST_CACHE_NAME
         try:
             self.root.mkdir(parents=True, exist_ok=True)
         except OSError:
             cache = None  # a store we cannot write: digests are simply not cached
-        return describe_files(paths, base=base, digest_cache=cache)
+        return describe_files(paths, base=base, digest_cache=cache, hasher=hasher)
 
     def writer(self, stage: str, fp: str, *, wait: bool = True, timeout: float | None = None,
                force: bool = False) -> ArtifactWriter:

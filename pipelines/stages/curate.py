@@ -17,12 +17,13 @@ import pyarrow.parquet as pq
 
 from pipelines.artifacts import ArtifactWriter, Manifest
 from pipelines.config import ConfigError
-from pipelines.execution import run_tasks
+from pipelines.execution import input_hasher, run_tasks
 from pipelines.stages.base import RunContext, StageError, build_artifact
+from womd_curation import storage
 from womd_curation.curation import CurationConfig, curate_scenario
 from womd_curation.decode import DecodeTally, decode_scenario
 from womd_curation.errors import DecodeError, ShardError
-from womd_curation.sources import WOMD_SPLITS, find_split_shards
+from womd_curation.sources import WOMD_SPLITS, find_split_shards, find_url_split_shards
 from womd_curation.tfrecord import read_records
 
 STAGE = "curate"
@@ -99,8 +100,14 @@ def _split_order(split: str) -> tuple[int, str]:
     return (WOMD_SPLITS.index(split) if split in WOMD_SPLITS else len(WOMD_SPLITS), split)
 
 
-def plan_tasks(input_spec: str, split: str | None) -> tuple[Path, list[ShardTask]]:
-    """The input root and the shard tasks, in the report's order (split, then path)."""
+def plan_tasks(input_spec: str, split: str | None) -> tuple[Path | str, list[ShardTask]]:
+    """The input root and the shard tasks, in the report's order (split, then path); for an
+    object-store URL the root is a URL (only the listing is read)."""
+    if storage.is_url(input_spec):
+        root_url, groups = find_url_split_shards(input_spec, split)
+        return root_url, [ShardTask(name, u[len(root_url) + 1:], u)
+                          for name in sorted(groups, key=_split_order) for u in groups[name]]
+    input_spec = storage.local_path(input_spec)
     groups = find_split_shards(input_spec, split)
     spec = Path(input_spec)
     root = spec if spec.is_dir() else next(iter(groups.values()))[0].parent
@@ -147,7 +154,8 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     config = ctx.section(STAGE)
     check_config(config)
     root, tasks = plan_tasks(ctx.input, ctx.split)
-    shards = ctx.store.describe_inputs([t.path for t in tasks], base=root)
+    shards = ctx.store.describe_inputs([t.path for t in tasks], base=root, hasher=input_hasher(
+        ctx.execution, remote=isinstance(root, str)))
     by_path = {s["path"]: s for s in shards}
     inputs = {"shards": [by_path[t.shard] | {"split": t.split} for t in tasks]}
     keys = [f"{i:06d}" for i in range(len(tasks))]
@@ -167,7 +175,8 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
         return _counts(table) | {"reference_path_records": slow}
 
     manifest, hit = build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build,
-                                   extra={"input_root": str(root.resolve()),
+                                   extra={"input_root": root if isinstance(root, str)
+                                          else str(root.resolve()),
                                           "on_error": ctx.on_error})
     if hit and manifest.counts.get("corrupt"):  # built by a --on-error skip run
         _fail_on_corrupt(ctx, pq.read_table(ctx.store.path(STAGE, manifest.fingerprint)

@@ -1,0 +1,68 @@
+"""Input digests as Dask tasks (`--scheduler`): the driver reads no shard bytes, the digests
+and fingerprints are those the driver would compute, and the digest cache (path, size,
+mtime, inode) still spares unchanged shards."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import pytest
+
+from pipelines.artifacts import describe_files
+from pipelines.cli import main
+from pipelines.execution import Execution, input_hasher
+from womd_curation.synthetic import SyntheticConfig, generate_shards
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                      dashboard_address=":0", silence_logs=logging.CRITICAL) as c:
+        yield c.scheduler_address
+
+
+def test_no_hasher_without_a_scheduler_for_local_inputs():
+    assert input_hasher(Execution(), remote=False) is None
+    assert input_hasher(Execution(scheduler="tcp://x:1"), remote=False) is not None
+    assert input_hasher(Execution(), remote=True) is not None
+
+
+def test_task_digests_equal_driver_digests_and_are_cached(tmp_path, cluster, monkeypatch):
+    shards = generate_shards(tmp_path / "in", SyntheticConfig(num_scenarios=6, num_shards=3))
+    want = describe_files(shards, base=tmp_path / "in")
+    hasher = input_hasher(Execution(scheduler=cluster), remote=False)
+    asked: list[list[str]] = []
+
+    def counting(paths: list[str]) -> list[str]:
+        asked.append(paths)
+        return hasher(paths)
+
+    # the driver opens no shard: every digest comes from a task
+    import pipelines.artifacts.digests as digests
+
+    monkeypatch.setattr(digests, "sha256_file", _no_driver_reads)
+    cache = tmp_path / "cache.json"
+    assert describe_files(shards, base=tmp_path / "in", digest_cache=cache,
+                          hasher=counting) == want
+    assert describe_files(shards, base=tmp_path / "in", digest_cache=cache,
+                          hasher=counting) == want
+    assert [len(a) for a in asked] == [3]  # the second call was all cache hits
+
+
+def _no_driver_reads(path):
+    raise AssertionError(f"the driver read {path}")
+
+
+def test_a_scheduler_run_has_the_fingerprint_of_a_local_run(tmp_path, cluster):
+    generate_shards(tmp_path / "in", SyntheticConfig(num_scenarios=8, num_shards=2, seed=3))
+    fps = []
+    for name, extra in (("a", []), ("b", ["--scheduler", cluster])):
+        assert main(["run", "curate", "--input", str(tmp_path / "in"), "--artifacts",
+                     str(tmp_path / name), "--workers", "1", "--no-progress", *extra]) == 0
+        (d,) = [p for p in (tmp_path / name / "curate").iterdir() if not p.name.startswith(".")]
+        m = json.loads((d / "manifest.json").read_text())
+        fps.append((m["fingerprint"], m["inputs"]))
+    assert fps[0] == fps[1]
