@@ -66,3 +66,35 @@ def test_a_scheduler_run_has_the_fingerprint_of_a_local_run(tmp_path, cluster):
         m = json.loads((d / "manifest.json").read_text())
         fps.append((m["fingerprint"], m["inputs"]))
     assert fps[0] == fps[1]
+
+
+def test_object_identities_per_store():
+    from pipelines.artifacts.digests import object_identity
+
+    assert object_identity("s3://b/k", {"ETag": '"abc"', "size": 3}) == ("s3-etag", "abc")
+    assert object_identity("s3://b/k", {"ETag": '"abc"', "VersionId": "v1"}) == \
+        ("s3-etag", "abc@v1")
+    assert object_identity("gs://b/k", {"generation": "17", "md5Hash": "bWQ1"}) == \
+        ("gcs-generation", "17:bWQ1")
+    assert object_identity("gs://b/k", {"generation": 17, "crc32c": "Y3Jj"}) == \
+        ("gcs-generation", "17:Y3Jj")
+    assert object_identity("abfs://c/k", {"etag": "0x8D"}) == ("azure-etag", "0x8D")
+    assert object_identity("memory://b/k", {"size": 3}) is None
+    assert object_identity("s3://b/k", {"size": 3}) is None  # a store without ETags
+
+
+def test_stores_without_an_identity_get_a_content_hash(tmp_path):
+    import hashlib
+
+    import fsspec
+
+    fs = fsspec.filesystem("memory")
+    fs.pipe("memory://noid/a/x.tfrecord", b"abc" * 1000)
+    fs.pipe("memory://noid/a/y.tfrecord", b"")
+    got = describe_files(["memory://noid/a/x.tfrecord", "memory://noid/a/y.tfrecord"],
+                         base="memory://noid/a", digest_cache=tmp_path / "c.json")
+    assert got == [{"path": "x.tfrecord", "size": 3000, "url": "memory://noid/a/x.tfrecord",
+                    "identity_kind": "sha256",
+                    "identity": hashlib.sha256(b"abc" * 1000).hexdigest()},
+                   {"path": "y.tfrecord", "size": 0, "url": "memory://noid/a/y.tfrecord",
+                    "identity_kind": "sha256", "identity": hashlib.sha256(b"").hexdigest()}]
