@@ -27,6 +27,7 @@ to the ego's current heading. Units: metres, m/s, radians. The array layout is
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -48,25 +49,38 @@ class Scene:
     Attributes:
         scenario: the decoded scenario.
         config: the config it was prepared for.
-        heading: (T, S) float64 wrapped headings.
         polylines: the map features of the configured kinds, flattened.
-        lanes: lane segments for the causal parked rule (None for "full_track").
+        heading: (T, S) float64 wrapped headings (computed on first use; extract_sample
+            wraps only the rows it reads, to the same values).
+        lanes: lane segments for the causal parked rule (None for "full_track"; built on
+            first use, i.e. only for a scenario with a stationary candidate agent).
     """
 
     scenario: Scenario
     config: FeatureConfig
-    heading: np.ndarray
     polylines: MapPolylines
-    lanes: LaneSegments | None
+
+    @cached_property
+    def heading(self) -> np.ndarray:
+        return self.scenario.tracks.wrapped_heading()
+
+    @cached_property
+    def lanes(self) -> LaneSegments | None:
+        return (LaneSegments.from_map(self.scenario.map_features)
+                if self.config.parked_rule == "causal" else None)
 
 
 def prepare_scene(scenario: Scenario, config: FeatureConfig) -> Scene:
-    """Per-scenario work shared by all its egos (map flattening, lane segments)."""
-    lanes = (LaneSegments.from_map(scenario.map_features)
-             if config.parked_rule == "causal" else None)
+    """Per-scenario work shared by all its egos (map flattening; lane segments on demand)."""
     polylines = MapPolylines.build(scenario.map_features, scenario.signals,
                                    scenario.current_time_index, config.map_feature_types)
-    return Scene(scenario, config, scenario.tracks.wrapped_heading(), polylines, lanes)
+    return Scene(scenario, config, polylines)
+
+
+def _wrapped(h: np.ndarray) -> np.ndarray:
+    """Headings wrapped to [-pi, pi) exactly as ``Tracks.wrapped_heading`` wraps them."""
+    with np.errstate(invalid="ignore"):
+        return (h.astype(np.float64) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def empty_sample(config: FeatureConfig) -> dict[str, np.ndarray]:
@@ -101,7 +115,8 @@ def extract_sample(scenario: Scenario, ego_track_index: int, config: FeatureConf
         raise ValueError(f"ego track index {e} out of range (0..{num_tracks - 1})")
     if not (0 <= cur < num_steps and t.valid[e, cur]):
         raise ValueError(f"ego track {e} is not valid at the current step {cur}")
-    x0, y0, h0 = float(t.x[e, cur]), float(t.y[e, cur]), float(scene.heading[e, cur])
+    ego_heading = _wrapped(t.heading[e])  # (S,): the ego's row of Scene.heading
+    x0, y0, h0 = float(t.x[e, cur]), float(t.y[e, cur]), float(ego_heading[cur])
     if not np.isfinite([x0, y0, h0]).all():
         raise ValueError(f"ego track {e} has a non-finite state at the current step {cur}")
     c0, s0 = np.cos(h0), np.sin(h0)
@@ -121,7 +136,7 @@ def extract_sample(scenario: Scenario, ego_track_index: int, config: FeatureConf
     sc = np.clip(steps, 0, num_steps - 1)
     valid = inside & t.valid[e, sc]
     hx, hy = to_ego(t.x[e, sc], t.y[e, sc])
-    dh = scene.heading[e, sc] - h0
+    dh = ego_heading[sc] - h0
     hvx, hvy = rotate(t.velocity_x[e, sc].astype(np.float64),
                       t.velocity_y[e, sc].astype(np.float64))
     hist = np.stack([hx, hy, np.cos(dh), np.sin(dh), hvx, hvy], axis=1)
@@ -144,9 +159,9 @@ def extract_sample(scenario: Scenario, ego_track_index: int, config: FeatureConf
     if n:
         avx, avy = rotate(t.velocity_x[sel, cur].astype(np.float64),
                           t.velocity_y[sel, cur].astype(np.float64))
-        yaw = scene.heading[sel, cur] - h0
+        yaw = _wrapped(t.heading[sel, cur]) - h0
         otype = t.object_type[sel]
-        parked = parked_flags(t, sel, cur, config, lanes=scene.lanes)
+        parked = parked_flags(t, sel, cur, config, lanes=lambda: scene.lanes)
         agents = np.stack([ax_[sel], ay_[sel], avx, avy, np.cos(yaw), np.sin(yaw),
                            t.length[sel, cur], t.width[sel, cur],
                            otype == ObjectType.VEHICLE, otype == ObjectType.PEDESTRIAN,
@@ -173,7 +188,7 @@ def extract_sample(scenario: Scenario, ego_track_index: int, config: FeatureConf
     inside = fsteps < num_steps
     fc = np.clip(fsteps, 0, num_steps - 1)
     fx, fy = to_ego(t.x[e, fc], t.y[e, fc])
-    fh = scene.heading[e, fc] - h0
+    fh = ego_heading[fc] - h0
     truth = inside & t.valid[e, fc] & np.isfinite(fx) & np.isfinite(fy) & np.isfinite(fh)
     known = np.concatenate([[0], np.flatnonzero(truth) + 1])  # 0 = the current step
     kx = np.concatenate([[0.0], fx[truth]])

@@ -39,6 +39,7 @@ reference implementation's numbers; the vehicle-only restriction applies to it a
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -140,12 +141,14 @@ def stationary(tracks: Tracks, track_indices: np.ndarray, steps: slice,
 
 
 def parked_flags(tracks: Tracks, track_indices: np.ndarray, current_step: int,
-                 config: FeatureConfig, lanes: LaneSegments | None = None,
+                 config: FeatureConfig,
+                 lanes: LaneSegments | Callable[[], LaneSegments] | None = None,
                  map_features: MapFeatures | None = None) -> np.ndarray:
     """(n,) bool is_parked of the given tracks under ``config.parked_rule``.
 
     The causal rule needs the lane segments: pass `lanes` (reusable across egos of one
-    scenario) or `map_features` to build them.
+    scenario; or a function giving them, called only when some track is a stationary
+    candidate) or `map_features` to build them.
     """
     idx = np.asarray(track_indices, np.int64)
     if idx.size == 0:
@@ -159,6 +162,8 @@ def parked_flags(tracks: Tracks, track_indices: np.ndarray, current_step: int,
     out = np.zeros(idx.size, bool)
     if not cand.any():
         return out
+    if callable(lanes):
+        lanes = lanes()
     if lanes is None:
         if map_features is None:
             raise ValueError("parked_flags: the causal rule needs lanes or map_features")

@@ -150,6 +150,14 @@ def _flatten(kind: np.ndarray, offsets: np.ndarray, px: np.ndarray, py: np.ndarr
     return _Flat(x, y, src, feature_of, first, last, arc, ux, uy)
 
 
+def _gather(point_offsets: np.ndarray, npts: np.ndarray, features: np.ndarray) -> np.ndarray:
+    """Indices into the map's points of the points of `features`, feature after feature."""
+    n = npts[features]
+    offsets = np.concatenate([[0], np.cumsum(n)]).astype(np.int64)
+    owner = np.repeat(np.arange(features.size), n)
+    return point_offsets[features][owner] + np.arange(owner.size) - offsets[owner]
+
+
 @dataclass(frozen=True, eq=False)
 class MapPolylines:
     """The selectable map features of one scenario (of a configured kind, with points, all
@@ -176,24 +184,25 @@ class MapPolylines:
               kinds: tuple[str, ...]) -> MapPolylines:
         codes = np.asarray([KIND_BY_NAME[k] for k in kinds], np.int8)
         npts = mf.num_points()
-        selectable = np.isin(mf.kind, codes) & (npts > 0)
-        pts = mf.points
+        features = np.flatnonzero(np.isin(mf.kind, codes) & (npts > 0)).astype(np.int64)
+        src = _gather(mf.point_offsets, npts, features)
+        px, py = mf.points[src, 0].astype(np.float64), mf.points[src, 1].astype(np.float64)
         # Corrupt points (NaN, inf, or finite but beyond any real coordinate) make their
         # feature unselectable: they would become inf in the float32 store, and a 1e9 m
-        # segment would be cut into ~1e8 pieces.
-        ok = (np.abs(pts[:, :2]) <= MAX_ABS_COORDINATE).all(axis=1)  # False for NaN
-        if not ok.all():
+        # segment would be cut into ~1e8 pieces. Only the selectable kinds' points are looked at.
+        ok = (np.abs(px) <= MAX_ABS_COORDINATE) & (np.abs(py) <= MAX_ABS_COORDINATE)
+        if not ok.all():  # False for NaN
+            n = npts[features]
             bad = np.concatenate([[0], np.cumsum(~ok)])
-            selectable &= bad[mf.point_offsets[1:]] == bad[mf.point_offsets[:-1]]
-        features = np.flatnonzero(selectable).astype(np.int64)
-        n = npts[features]
-        offsets = np.concatenate([[0], np.cumsum(n)]).astype(np.int64)
-        owner = np.repeat(np.arange(features.size), n)
-        src = mf.point_offsets[features][owner] + np.arange(owner.size) - offsets[owner]
+            ends = np.concatenate([[0], np.cumsum(n)])
+            keep = bad[ends[1:]] == bad[ends[:-1]]
+            features = features[keep]
+            src = _gather(mf.point_offsets, npts, features)
+            px, py = mf.points[src, 0].astype(np.float64), mf.points[src, 1].astype(np.float64)
+        offsets = np.concatenate([[0], np.cumsum(npts[features])]).astype(np.int64)
         lanes, states = signal_states_at(signals, current_step)
         attributes = feature_attributes(mf, lanes, states)[features]
-        return cls(features, mf.kind[features], offsets, pts[src, 0].astype(np.float64),
-                   pts[src, 1].astype(np.float64), attributes)
+        return cls(features, mf.kind[features], offsets, px, py, attributes)
 
     @property
     def num_features(self) -> int:
