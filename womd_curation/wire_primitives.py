@@ -1,6 +1,9 @@
 """Compiled primitives of the wire walk (`womd_curation.wire_walk`): varints, keys,
 little-endian fixed-width values, length-delimited bounds, closed enums, packed runs, and
-the learned layouts of fixed-size messages. All are inlined into the walk."""
+the learned layouts of fixed-size messages. All are inlined into the walk.
+
+Numba's on-disk cache of `walk` is keyed on wire_walk.py alone: after editing only this
+module, delete womd_curation/__pycache__/wire_walk.*.nb[ic] (or touch wire_walk.py)."""
 
 from __future__ import annotations
 
@@ -127,3 +130,35 @@ def _match(lay, t, buf, start, length):
         else:
             return s
     return -1
+
+
+@njit(cache=True, inline="always")
+def _fill(lay, t, slot, buf, start, row, st64, st32, st8, pts, sigp):
+    """Write the fields of the message at buf[start:] by its learned layout `slot` of type t
+    (0 ObjectState, 1 MapPoint, 2 a lane state's stop point) into output row `row`."""
+    for j in range(lay[t, slot, 1]):
+        p = start + lay[t, slot, 2 + 2 * j] + 1
+        tag = lay[t, slot, 3 + 2 * j]
+        f, w = tag >> 3, tag & 7
+        if t == 0:
+            if w == 1 and 2 <= f <= 4:
+                st64[f - 2, row] = _i64(buf, p)
+            elif w == 5 and 5 <= f <= 10:
+                st32[f - 5, row] = _u32(buf, p)
+            elif w == 0 and f == 11:
+                st8[row] = 1 if buf[p] != 0 else 0
+        elif w == 1 and f <= 3:
+            if t == 1:
+                pts[row, f - 1] = _i64(buf, p)
+            else:
+                sigp[row, f - 1] = _i64(buf, p)
+
+
+@njit(cache=True, inline="always")
+def _zero_state(st64, st32, st8, row):
+    """A new ObjectState row: every field at its default until read."""
+    for j in range(3):
+        st64[j, row] = 0
+    for j in range(6):
+        st32[j, row] = 0
+    st8[row] = 0

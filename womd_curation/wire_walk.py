@@ -19,8 +19,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from womd_curation.wire_primitives import (_MAX_FIELDS, _SLOTS, _enum, _i64, _key, _kind_of,
-                                          _match, _packed, _sub, _u32, _varint)
+from womd_curation.wire_primitives import (_MAX_FIELDS, _SLOTS, _enum, _fill, _i64, _key,
+                                          _kind_of, _match, _packed, _sub, _u32, _varint,
+                                          _zero_state)
 
 # Counter / scalar slots of `sc`.
 (NTS, NTRACK, NSTATE, NTTP, NOOI, NFEAT, NPT, NENTRY, NEXIT, NSTOPL, NSIG, NDYN, ID_START,
@@ -172,6 +173,7 @@ def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, fea
                 if num <= 2 and fill:
                     ttp[row, num - 1] = np.int64(np.int32(v))
         elif wire == 2:
+            kend = pos
             start, sub = _sub(buf, pos, lim)
             if sub < 0:
                 ok = False
@@ -183,11 +185,7 @@ def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, fea
                     child, child_row = STATE, sc[NSTATE]
                     sc[NSTATE] += 1
                     if fill:
-                        for j in range(3):
-                            st64[j, child_row] = 0
-                        for j in range(6):
-                            st32[j, child_row] = 0
-                        st8[child_row] = 0
+                        _zero_state(st64, st32, st8, child_row)
                         tracks[track, 2] += 1
             elif m == POINT or m == STATE or m == SIGNAL_POINT:
                 pass  # an unknown length-delimited field
@@ -286,22 +284,32 @@ def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, fea
                     child = -1
                 elif slot >= 0:
                     child = -1
-                    for j in range(lay[t, slot, 1]):
-                        p = start + lay[t, slot, 2 + 2 * j] + 1
-                        tag = lay[t, slot, 3 + 2 * j]
-                        f, w = tag >> 3, tag & 7
+                    _fill(lay, t, slot, buf, start, child_row, st64, st32, st8, pts, sigp)
+                    # A run of the same repeated field (a track's states, a polyline's
+                    # points): read while the next one has the same one-byte key, a one-byte
+                    # length and a learned layout, with the bookkeeping of the general path.
+                    kb = buf[key_at]
+                    run = kend - key_at == 1 and (t == 0 or (t == 1 and m != STOP_SIGN))
+                    while run and pos + 1 < lim and buf[pos] == kb and buf[pos + 1] < 0x80:
+                        start = pos + 2
+                        sub = start + np.int64(buf[pos + 1])
+                        if sub > lim:
+                            break
+                        slot = _match(lay, t, buf, start, sub - start)
+                        if slot < 0:
+                            break
                         if t == 0:
-                            if w == 1 and 2 <= f <= 4:
-                                st64[f - 2, child_row] = _i64(buf, p)
-                            elif w == 5 and 5 <= f <= 10:
-                                st32[f - 5, child_row] = _u32(buf, p)
-                            elif w == 0 and f == 11:
-                                st8[child_row] = 1 if buf[p] != 0 else 0
-                        elif w == 1 and f <= 3:
-                            if t == 1:
-                                pts[child_row, f - 1] = _i64(buf, p)
-                            else:
-                                sigp[child_row, f - 1] = _i64(buf, p)
+                            child_row = sc[NSTATE]
+                            sc[NSTATE] += 1
+                            _zero_state(st64, st32, st8, child_row)
+                            tracks[track, 2] += 1
+                        else:
+                            child_row = sc[NPT]
+                            sc[NPT] += 1
+                            pts[child_row, 0] = pts[child_row, 1] = pts[child_row, 2] = 0
+                            feats[feat, 5] += 1
+                        _fill(lay, t, slot, buf, start, child_row, st64, st32, st8, pts, sigp)
+                        pos = sub
                 else:
                     learning, learn_t, learn_start = True, t, start
                     cur[1] = 0
