@@ -392,8 +392,8 @@ def test_real_size_preset() -> None:
     for i in range(2):
         s = make_scenario(cfg, i)
         data = s.SerializeToString(deterministic=True)
-        assert 0.9e6 <= len(data) <= 1.6e6
-        assert 80 <= len(s.tracks) <= 250 and 200 <= len(s.map_features) <= 650
+        assert 0.4e6 <= len(data) <= 2.5e6
+        assert 37 <= len(s.tracks) <= 257 and 200 <= len(s.map_features) <= 650
         lanes = [f.lane for f in s.map_features if f.HasField("lane")]
         assert len(lanes) > len(s.map_features) / 3
         npts = [len(lane.polyline) for lane in lanes]

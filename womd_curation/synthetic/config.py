@@ -13,10 +13,12 @@ TRUTH_FILE = "_synthetic_truth.parquet"
 
 @dataclass(frozen=True)
 class Preset:
-    """Scene size: track count range, target record size range (bytes), traffic spacing (m)."""
+    """Scene size: track count range, target record size range (bytes; None: the track count
+    is drawn log-uniformly in its range instead of filling the record to a size), traffic
+    spacing (m), points per lane segment, least number of map features."""
 
     tracks: tuple[int, int]
-    record_bytes: tuple[int, int]
+    record_bytes: tuple[int, int] | None
     spacing: float
     segment_points: tuple[int, int]
     min_features: int
@@ -24,7 +26,9 @@ class Preset:
 
 PRESETS = {
     "small": Preset((20, 40), (60_000, 140_000), 25.0, (30, 100), 40),
-    "real": Preset((80, 250), (950_000, 1_500_000), 14.0, (16, 61), 245),
+    # WOMD-size: tracks drawn log-uniformly in 37..257 (record_bytes None), maps of 10k-40k
+    # points in 200-650 features (map.REAL_ROAD_M / REAL_ARM_M).
+    "real": Preset((37, 257), None, 14.0, (20, 76), 210),
 }
 
 
@@ -37,7 +41,7 @@ class SyntheticConfig:
         num_shards: files; scenarios are split contiguously across them.
         seed: dataset seed; scenario i depends only on (seed, i).
         size: "small" (fast test scenes, ~20-40 tracks, ~60-140 KB) or "real" (WOMD-sized:
-            80-250 tracks, 200-600 map features, 0.9-1.6 MB records).
+            37-257 tracks, 200-650 map features with 10k-40k points, ~0.6-2.4 MB records).
         static_share: share of scenarios whose SDC never moves (< 1 m over the track).
         gap_share: share of scenarios with validity gaps injected into the SDC track.
         layout_weights: relative weights of LAYOUTS (straight, curve, junction3, junction4).

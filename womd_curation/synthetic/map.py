@@ -388,12 +388,18 @@ def junction(rng: np.random.Generator, layout: str, arm_length: float, small: bo
                    list(arms_present) if has_cw else [])
 
 
+# WOMD-size maps (the "real" preset): road length and junction arm length ranges (m), sized
+# so that maps hold 10k-40k points in 200-650 features, as real WOMD scenarios do.
+REAL_ROAD_M = (700.0, 950.0)
+REAL_ARM_M = (235.0, 370.0)
+
+
 def make_map(rng: np.random.Generator, layout: str, small: bool) -> RoadMap:
     """A layout sized for the preset: `small` keeps arms short and lanes few."""
     if layout in ("straight", "curve"):
-        length = float(rng.uniform(90.0, 130.0) if small else rng.uniform(360.0, 520.0))
+        length = float(rng.uniform(90.0, 130.0) if small else rng.uniform(*REAL_ROAD_M))
         return single_road(rng, layout, length, small)
-    arm = float(rng.uniform(28.0, 42.0) if small else rng.uniform(150.0, 240.0))
+    arm = float(rng.uniform(28.0, 42.0) if small else rng.uniform(*REAL_ARM_M))
     return junction(rng, layout, arm, small)
 
 

@@ -227,8 +227,12 @@ def generate_scenario(config: SyntheticConfig, index: int) -> tuple[pb.Scenario,
     world = World.draw(rng)
     m = encode_map(rng, rmap, world, preset.segment_points, preset.min_features)
     n_signal = sum(ln.kind == "junction" for ln in rmap.lanes) if rmap.control == "signal" else 0
-    budget = float(rng.uniform(*preset.record_bytes)) - len(m.data) - n_signal * 44 * NUM_STEPS - 1000
-    n_tracks = int(np.clip(round(budget / 4300.0), *preset.tracks))
+    if preset.record_bytes is None:
+        lo, hi = preset.tracks
+        n_tracks = int(np.clip(round(np.exp(rng.uniform(np.log(lo), np.log(hi)))), lo, hi))
+    else:
+        budget = float(rng.uniform(*preset.record_bytes)) - len(m.data) - n_signal * 44 * NUM_STEPS - 1000
+        n_tracks = int(np.clip(round(budget / 4300.0), *preset.tracks))
     tracks = make_agents(rng, rmap, n_tracks, config.static_share, config.gap_share, preset.spacing)
     sid = scenario_id(config.seed, index)
     data, sdc_index, _ = encode_scenario(rng, sid, tracks, world, m)
