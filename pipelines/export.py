@@ -42,6 +42,7 @@ from pipelines.stages.base import StageError
 from womd_curation.decode import decode_scenario
 from womd_curation.submission import (ObjectPrediction, SubmissionInfo, build_submission,
                                       ego_to_global, endpoint_density_scores, to_2hz)
+from womd_curation import storage
 from womd_curation.tfrecord import read_records
 
 log = logging.getLogger("pipelines")
@@ -105,7 +106,7 @@ def _predictor(store: ArtifactStore, evaluate: Manifest, variant: str, device: t
 def _ego_poses(curate: Manifest, index: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     """(origin (n, 2), heading (n,)) of each index row's ego at the current step, global frame,
     read from the shards of the curate artifact."""
-    root = Path(curate.extra["input_root"])
+    root = str(curate.extra["input_root"])
     origin = np.zeros((index.height, 2))
     heading = np.zeros(index.height)
     rows = index.with_row_index("_pos")
@@ -113,8 +114,8 @@ def _ego_poses(curate: Manifest, index: pl.DataFrame) -> tuple[np.ndarray, np.nd
         want: dict[int, list[dict[str, Any]]] = {}
         for r in part.iter_rows(named=True):
             want.setdefault(int(r["record_index"]), []).append(r)
-        path = root / shard
-        if not path.is_file():
+        path = storage.join(root, shard)
+        if not storage.is_url(path) and not Path(path).is_file():
             raise StageError(f"{path}: shard of {curate.ref} not found (moved since curation?)")
         found = 0
         for raw in read_records(path, skip_corrupt=True):
