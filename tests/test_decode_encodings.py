@@ -3,6 +3,8 @@ official decoding's values; a tf.Example record is named as such."""
 
 from __future__ import annotations
 
+import struct
+
 import pytest
 
 from _reencode import parse, reencode, tf_example
@@ -109,3 +111,22 @@ def test_a_womd_tf_example_record_is_named_with_the_format_to_use():
     other = tf_example({"image/encoded": ["abc"]})
     with pytest.raises(DecodeError, match=r"a tf\.Example record .*'image/encoded'"):
         decode_scenario(other)
+
+
+def _ld(key: int, body: bytes) -> bytes:
+    return bytes([key, len(body)]) + body
+
+
+def test_learned_layouts_check_value_lengths_not_only_key_bytes():
+    """Two object states of one length with key bytes at the same offsets but other fields:
+    the second must not be read by the first one's layout (multi-byte varints, unknown fields)."""
+    x = struct.pack("<d", 12.5)
+    a = b"\x58\x81\x00" + b"\x60\x00" + b"\x11" + x  # valid=1 as a 2-byte varint, unknown 12
+    b = b"\x58\x81\x80\x60" + b"\x08\x11" + b"\x68\x00" * 4  # same keys at 0, 3, 5; 14 bytes
+    c = b"\xf8\x06\x96\x01" + b"\x11" + x + b"\x58\x01"  # a 2-byte key, unknown field 111
+    assert len(a) == len(b) == 14
+    track = _ld(0x1A, a) + _ld(0x1A, b) + _ld(0x1A, a) + _ld(0x1A, b) + _ld(0x1A, c) * 3
+    data = _ld(0x2A, b"id") + _ld(0x12, b"\x08\x07" + track)
+    expected = scenario_from_proto(pb.Scenario.FromString(data))
+    assert list(expected.tracks.x[0]) == [12.5, 0.0, 12.5, 0.0, 12.5, 12.5, 12.5]
+    assert_same(decode_wire(data), expected)

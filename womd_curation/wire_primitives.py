@@ -110,35 +110,104 @@ def _packed(buf, start, stop, fill, out, k, int32):
 
 
 # Learned layouts of the fixed-size messages (ObjectState, MapPoint, a lane state's stop
-# point): per message, _SLOTS layouts of [length, fields, (offset, tag) x fields].
+# point): per message type, _SLOTS layouts of [length, fields, simple, (offset, key bytes,
+# key length, value length) x fields]. Any key (up to 5 bytes) and any value (varints of any
+# length, length-delimited unknown fields) is learnable: a message matches a layout when it
+# has its length, its key bytes where the layout has them and values of the same lengths
+# there, so its fields tile it exactly as the learned one's did. `simple` layouts (one-byte
+# keys, fixed-width or one-byte varint values: what writers usually produce) are checked by
+# their first key byte alone. A zero layout matches the empty message.
 _SLOTS, _MAX_FIELDS = 4, 16
+_LAYOUT = 3 + 4 * _MAX_FIELDS
+
+
+@njit(cache=True, inline="always")
+def _learn(cur, buf, key_at, pos, learn_start):
+    """Add the field whose key spans buf[key_at:pos] to the layout being learned (closing the
+    previous field's value length); False when the message is not learnable."""
+    n = cur[1]
+    kl = pos - key_at
+    if n >= _MAX_FIELDS or kl > 5:
+        return False
+    if n:
+        cur[2 + 4 * n] = key_at - learn_start - cur[4 * n - 1] - cur[4 * n + 1]
+    kbytes = np.int64(0)
+    for i in range(kl):
+        kbytes |= np.int64(buf[key_at + i]) << (8 * i)
+    cur[3 + 4 * n], cur[4 + 4 * n], cur[5 + 4 * n] = key_at - learn_start, kbytes, kl
+    cur[1] = n + 1
+    return True
+
+
+@njit(cache=True, inline="always")
+def _close_layout(cur, length):
+    """Finish the layout being learned: the message's length, the last value's length, and
+    whether it is simple."""
+    n = cur[1]
+    cur[0] = length
+    cur[2 + 4 * n] = length - cur[4 * n - 1] - cur[4 * n + 1]
+    simple = 1
+    for j in range(n):
+        w, kl, vl = cur[4 + 4 * j] & 7, cur[5 + 4 * j], cur[6 + 4 * j]
+        if kl != 1 or w == 2 or (w == 0 and vl != 1):
+            simple = 0
+    cur[2] = simple
 
 
 @njit(cache=True, inline="always")
 def _match(lay, t, buf, start, length):
     """The slot of a learned layout of message type t that the message at buf[start:start +
-    length] has (every tag byte where the layout has it, one-byte varints), or -1."""
+    length] has, or -1."""
     for s in range(_SLOTS):
-        n = lay[t, s, 1]
-        if lay[t, s, 0] != length or n == 0:
+        if lay[t, s, 0] != length:
             continue
-        for j in range(n):
-            off = np.uint64(start + lay[t, s, 2 + 2 * j])
-            tag = lay[t, s, 3 + 2 * j]
-            if buf[off] != tag or ((tag & 7) == 0 and buf[off + np.uint64(1)] >= 0x80):
-                break
+        good = True
+        if lay[t, s, 2]:
+            for j in range(lay[t, s, 1]):
+                off = np.uint64(start + lay[t, s, 3 + 4 * j])
+                tag = lay[t, s, 4 + 4 * j]
+                if buf[off] != tag or ((tag & 7) == 0 and buf[off + np.uint64(1)] >= 0x80):
+                    good = False
+                    break
         else:
+            for j in range(lay[t, s, 1]):
+                if not _field_matches(buf, start + lay[t, s, 3 + 4 * j], lay[t, s, 4 + 4 * j],
+                                      lay[t, s, 5 + 4 * j], lay[t, s, 6 + 4 * j]):
+                    good = False
+                    break
+        if good:
             return s
     return -1
 
 
 @njit(cache=True, inline="always")
+def _field_matches(buf, off, kbytes, kl, vl):
+    """The field at buf[off] has these key bytes and a value of vl bytes."""
+    for i in range(kl):
+        if buf[off + i] != ((kbytes >> (8 * i)) & 0xFF):
+            return False
+    w, v0 = kbytes & 7, off + kl
+    if w == 0:  # a varint of the same length: its continuation bits
+        for i in range(vl - 1):
+            if buf[v0 + i] < 0x80:
+                return False
+        return buf[v0 + vl - 1] < 0x80
+    if w == 2:  # a length-delimited value of the same length
+        ln, p2 = _varint(buf, v0, v0 + vl)
+        return p2 >= 0 and p2 - v0 + ln == vl
+    return True
+
+
+@njit(cache=True, inline="always")
 def _fill(lay, t, slot, buf, start, row, st64, st32, st8, pts, sigp):
     """Write the fields of the message at buf[start:] by its learned layout `slot` of type t
-    (0 ObjectState, 1 MapPoint, 2 a lane state's stop point) into output row `row`."""
+    (0 ObjectState, 1 MapPoint, 2 a lane state's stop point) into output row `row`. The
+    fields read have one-byte keys (numbers < 16); longer keys are unknown fields."""
     for j in range(lay[t, slot, 1]):
-        p = start + lay[t, slot, 2 + 2 * j] + 1
-        tag = lay[t, slot, 3 + 2 * j]
+        if lay[t, slot, 5 + 4 * j] != 1:
+            continue
+        p = start + lay[t, slot, 3 + 4 * j] + 1
+        tag = lay[t, slot, 4 + 4 * j]
         f, w = tag >> 3, tag & 7
         if t == 0:
             if w == 1 and 2 <= f <= 4:
@@ -146,7 +215,8 @@ def _fill(lay, t, slot, buf, start, row, st64, st32, st8, pts, sigp):
             elif w == 5 and 5 <= f <= 10:
                 st32[f - 5, row] = _u32(buf, p)
             elif w == 0 and f == 11:
-                st8[row] = 1 if buf[p] != 0 else 0
+                v, _ = _varint(buf, p, p + lay[t, slot, 6 + 4 * j])
+                st8[row] = 1 if v != 0 else 0
         elif w == 1 and f <= 3:
             if t == 1:
                 pts[row, f - 1] = _i64(buf, p)

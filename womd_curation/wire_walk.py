@@ -19,7 +19,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from womd_curation.wire_primitives import (_MAX_FIELDS, _SLOTS, _enum, _fill, _i64, _key,
+from womd_curation.wire_primitives import (_LAYOUT, _SLOTS, _enum, _fill, _i64,
+                                          _close_layout, _key, _learn,
                                           _kind_of, _match, _packed, _sub, _u32, _varint,
                                           _zero_state)
 
@@ -50,9 +51,9 @@ def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, fea
     track = feat = step = 0
     member = 0  # FeatureKind of the current feature's oneof member (0: none yet)
     stop_row = -1  # the current stop sign's position row (-1: none yet)
-    lay = np.zeros((3, _SLOTS, 2 + 2 * _MAX_FIELDS), np.int64)
+    lay = np.zeros((3, _SLOTS, _LAYOUT), np.int64)
     learned = np.zeros(3, np.int64)  # layouts learned so far, per type
-    cur = np.zeros(2 + 2 * _MAX_FIELDS, np.int64)
+    cur = np.zeros(_LAYOUT, np.int64)
     learning = False
     learn_t = learn_start = 0
     ok = True
@@ -63,9 +64,9 @@ def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, fea
                 ok = pos == lim
                 break
             if learning and cur[1]:  # the message just read: its layout, learned
+                _close_layout(cur, lim - learn_start)
                 slot = learned[learn_t] % _SLOTS
                 learned[learn_t] += 1
-                cur[0] = lim - learn_start
                 lay[learn_t, slot] = cur
             learning = False
             depth -= 1
@@ -76,14 +77,8 @@ def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, fea
             ok = False
             break
         m, row = kind_at[depth], row_at[depth]
-        if learning:  # a learnable layout: one-byte keys, fixed-size values
-            n = cur[1]
-            if (pos - key_at == 1 and wire != 2 and n < _MAX_FIELDS
-                    and (wire != 0 or (pos < lim and buf[pos] < 0x80))):
-                cur[2 + 2 * n], cur[3 + 2 * n] = key_at - learn_start, buf[key_at]
-                cur[1] = n + 1
-            else:
-                learning = False
+        if learning:  # a learnable layout: no sub-messages, at most _MAX_FIELDS fields
+            learning = _learn(cur, buf, key_at, pos, learn_start)
         if wire == 1 or wire == 5:
             width = 8 if wire == 1 else 4
             if pos + width > lim:
