@@ -117,7 +117,7 @@ def _packed(buf, start, stop, fill, out, k, int32):
 # there, so its fields tile it exactly as the learned one's did. `simple` layouts (one-byte
 # keys, fixed-width or one-byte varint values: what writers usually produce) are checked by
 # their first key byte alone. A zero layout matches the empty message.
-_SLOTS, _MAX_FIELDS = 4, 16
+_SLOTS, _MAX_FIELDS = 4, 24  # ObjectState has 10 fields; room for unknown ones around them
 _LAYOUT = 3 + 4 * _MAX_FIELDS
 
 
