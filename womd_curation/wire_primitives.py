@@ -232,3 +232,29 @@ def _zero_state(st64, st32, st8, row):
     for j in range(6):
         st32[j, row] = 0
     st8[row] = 0
+
+
+@njit(cache=True, inline="always")
+def _canonical_point(buf, start, length):
+    """The MapPoint at buf[start:] is x, y, z in field order, nothing else (as WOMD's writer
+    lays them out): read without a layout lookup."""
+    q = np.uint64(start)
+    return (length == 27 and buf[q] == 0x09 and buf[q + np.uint64(9)] == 0x11
+            and buf[q + np.uint64(18)] == 0x19)
+
+
+@njit(cache=True, inline="always")
+def _canonical_state(buf, start, length):
+    """The ObjectState at buf[start:] is its ten fields in field order with a one-byte
+    `valid` (as WOMD's writer lays them out): read without a layout lookup."""
+    if length != 59:
+        return False
+    q = np.uint64(start)
+    for j in range(3):  # center_x, center_y, center_z: doubles
+        if buf[q + np.uint64(9 * j)] != 0x11 + 8 * j:
+            return False
+    for j in range(6):  # length .. velocity_y: floats
+        if buf[q + np.uint64(27 + 5 * j)] != 0x2D + 8 * j:
+            return False
+    return buf[q + np.uint64(57)] == 0x58 and buf[q + np.uint64(58)] < 0x80
+

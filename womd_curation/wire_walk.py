@@ -19,10 +19,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from womd_curation.wire_primitives import (_LAYOUT, _SLOTS, _enum, _fill, _i64,
-                                          _close_layout, _key, _learn,
-                                          _kind_of, _match, _packed, _sub, _u32, _varint,
-                                          _zero_state)
+from womd_curation.wire_primitives import (
+    _LAYOUT, _SLOTS, _canonical_point, _canonical_state, _close_layout, _enum, _fill, _i64, _key,
+    _kind_of, _learn, _match, _packed, _sub, _u32,
+    _varint, _zero_state)
 
 # Counter / scalar slots of `sc`.
 (NTS, NTRACK, NSTATE, NTTP, NOOI, NFEAT, NPT, NENTRY, NEXIT, NSTOPL, NSIG, NDYN, ID_START,
@@ -290,6 +290,25 @@ def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, fea
                         sub = start + np.int64(buf[pos + 1])
                         if sub > lim:
                             break
+                        if t == 0 and _canonical_state(buf, start, sub - start):
+                            child_row = sc[NSTATE]
+                            sc[NSTATE] += 1
+                            tracks[track, 2] += 1
+                            for j in range(3):  # inline: helpers taking arrays cost more
+                                st64[j, child_row] = _i64(buf, start + 1 + 9 * j)
+                            for j in range(6):
+                                st32[j, child_row] = _u32(buf, start + 28 + 5 * j)
+                            st8[child_row] = 1 if buf[start + 58] != 0 else 0
+                            pos = sub
+                            continue
+                        if t == 1 and _canonical_point(buf, start, sub - start):
+                            child_row = sc[NPT]
+                            sc[NPT] += 1
+                            feats[feat, 5] += 1
+                            for j in range(3):
+                                pts[child_row, j] = _i64(buf, start + 1 + 9 * j)
+                            pos = sub
+                            continue
                         slot = _match(lay, t, buf, start, sub - start)
                         if slot < 0:
                             break
