@@ -20,9 +20,9 @@ import numpy as np
 from numba import njit
 
 from womd_curation.wire_primitives import (
-    _LAYOUT, _SLOTS, _canonical_point, _canonical_state, _close_layout, _enum, _fill, _i64, _key,
-    _kind_of, _learn, _match, _packed, _sub, _u32,
-    _varint, _zero_state)
+    _LAYOUT, _MAX_FIELDS, _SLOTS, _canonical_point, _canonical_state, _close_layout, _enum,
+    _field_matches, _fill, _i64, _key, _kind_of, _learn, _match, _packed, _sub, _u32, _varint,
+    _zero_state)
 
 # Counter / scalar slots of `sc`.
 (NTS, NTRACK, NSTATE, NTTP, NOOI, NFEAT, NPT, NENTRY, NEXIT, NSTOPL, NSIG, NDYN, ID_START,
@@ -54,6 +54,8 @@ def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, fea
     lay = np.zeros((3, _SLOTS, _LAYOUT), np.int64)
     learned = np.zeros(3, np.int64)  # layouts learned so far, per type
     cur = np.zeros(_LAYOUT, np.int64)
+    plan = np.zeros((6, _MAX_FIELDS), np.int64)  # the plan of a run's layout
+    po, pt, pd, pk, pv, ps = plan[0], plan[1], plan[2], plan[3], plan[4], plan[5]
     learning = False
     learn_t = learn_start = 0
     ok = True
@@ -285,6 +287,25 @@ def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, fea
                     # length and a learned layout, with the bookkeeping of the general path.
                     kb = buf[key_at]
                     run = kend - key_at == 1 and (t == 0 or (t == 1 and m != STOP_SIGN))
+                    # The layout as a plan: offset, key, destination (0-2 st64, 3-8 st32,
+                    # 9 st8, 10-12 pts, -1 unknown), key and value length, simple; checked
+                    # while written.
+                    pn = lay[t, slot, 1] if run else -1
+                    plen = lay[t, slot, 0]
+                    for j in range(pn):
+                        tag, kl = lay[t, slot, 4 + 4 * j], lay[t, slot, 5 + 4 * j]
+                        vl = lay[t, slot, 6 + 4 * j]
+                        f, w = tag >> 3, tag & 7
+                        po[j], pt[j], pd[j], pk[j], pv[j] = lay[t, slot, 3 + 4 * j], tag, -1, kl, vl
+                        ps[j] = kl == 1 and w != 2 and (w != 0 or vl == 1)
+                        if kl != 1:
+                            continue
+                        if t == 0 and ((w == 1 and 2 <= f <= 4) or (w == 5 and 5 <= f <= 10)):
+                            pd[j] = f - 2
+                        elif t == 0 and w == 0 and f == 11:
+                            pd[j] = 9
+                        elif t == 1 and w == 1 and f <= 3:
+                            pd[j] = 9 + f
                     while run and pos + 1 < lim and buf[pos] == kb and buf[pos + 1] < 0x80:
                         start = pos + 2
                         sub = start + np.int64(buf[pos + 1])
@@ -309,6 +330,43 @@ def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, fea
                                 pts[child_row, j] = _i64(buf, start + 1 + 9 * j)
                             pos = sub
                             continue
+                        if pn >= 0 and sub - start == plen:
+                            # Written before the checks pass: on a mismatch the row is
+                            # zeroed and read again below, or by the general path.
+                            row = sc[NSTATE] if t == 0 else sc[NPT]
+                            if t == 0:
+                                _zero_state(st64, st32, st8, row)
+                            else:
+                                pts[row, 0] = pts[row, 1] = pts[row, 2] = 0
+                            good = True
+                            for j in range(pn):
+                                o = start + po[j]
+                                if ps[j]:
+                                    if buf[o] != pt[j] or ((pt[j] & 7) == 0 and buf[o + 1] >= 0x80):
+                                        good = False
+                                        break
+                                elif not _field_matches(buf, o, pt[j], pk[j], pv[j]):
+                                    good = False
+                                    break
+                                d = pd[j]
+                                if 0 <= d < 3:
+                                    st64[d, row] = _i64(buf, o + 1)
+                                elif 3 <= d < 9:
+                                    st32[d - 3, row] = _u32(buf, o + 1)
+                                elif d == 9:
+                                    v, _ = _varint(buf, o + 1, o + 1 + pv[j])
+                                    st8[row] = 1 if v != 0 else 0
+                                elif d >= 10:
+                                    pts[row, d - 10] = _i64(buf, o + 1)
+                            if good:
+                                if t == 0:
+                                    sc[NSTATE] += 1
+                                    tracks[track, 2] += 1
+                                else:
+                                    sc[NPT] += 1
+                                    feats[feat, 5] += 1
+                                pos = sub
+                                continue
                         slot = _match(lay, t, buf, start, sub - start)
                         if slot < 0:
                             break
