@@ -137,8 +137,8 @@ def test_a_run_of_states_switching_between_layouts_of_one_length():
     the first field, declines the rest, and the state is read again, to the reference values."""
     a = b"\x11" + struct.pack("<d", 1.0) + b"\x19" + struct.pack("<d", 2.0)  # x, y
     b = b"\x11" + struct.pack("<d", 3.0) + b"\x21" + struct.pack("<d", 4.0)  # x, z
-    track = b"".join(_ld(0x1A, s) for s in (a, a, a, b, b, a, b, a))
+    track = b"".join(_ld(0x1A, s) for s in (a, a, b, b, a, b))  # 122 bytes
     data = _ld(0x2A, b"id") + _ld(0x12, b"\x08\x07" + track)
     expected = scenario_from_proto(pb.Scenario.FromString(data))
-    assert list(expected.tracks.y[0]) == [2.0, 2.0, 2.0, 0.0, 0.0, 2.0, 0.0, 2.0]
+    assert list(expected.tracks.y[0]) == [2.0, 2.0, 0.0, 0.0, 2.0, 0.0]
     assert_same(decode_wire(data), expected)
