@@ -141,6 +141,36 @@ def _chunk_rows(spec, samples_per_chunk: int) -> int:
     return samples_per_chunk * max(1, CHUNK_BYTES // max(1, per_sample * samples_per_chunk))
 
 
+class _ChunkAligned:
+    """Appends rows to a Zarr array in whole chunks: rows are buffered until they fill the
+    next chunk boundary, so every chunk is encoded once (a shard's samples rarely end on a
+    boundary; writing them as they come would decode and re-encode the shared chunk)."""
+
+    def __init__(self, array: zarr.Array) -> None:
+        self.array = array
+        self.rows = array.chunks[0]
+        self.start = 0  # first buffered row; always on a chunk boundary
+        self.pending: list[np.ndarray] = []
+        self.count = 0
+
+    def append(self, block: np.ndarray) -> None:
+        self.pending.append(block)
+        self.count += len(block)
+        if self.count >= self.rows:
+            self._write(self.count - self.count % self.rows)
+
+    def flush(self) -> None:
+        if self.count:
+            self._write(self.count)
+
+    def _write(self, n: int) -> None:
+        data = np.concatenate(self.pending) if len(self.pending) > 1 else self.pending[0]
+        self.array[self.start:self.start + n] = data[:n]
+        rest = data[n:]
+        self.pending, self.count = ([rest], len(rest)) if len(rest) else ([], 0)
+        self.start += n
+
+
 def _write_store(writer: ArtifactWriter, tasks: list[FeatureTask], keys: list[str],
                  cfg: FeatureConfig) -> tuple[pl.DataFrame, int]:
     """Stream the partials into samples.zarr; return the sample index and the number of
@@ -160,6 +190,7 @@ def _write_store(writer: ArtifactWriter, tasks: list[FeatureTask], keys: list[st
                 s.name, shape=(sizes[split], *s.shape), dtype=s.dtype,
                 chunks=(min(max(sizes[split], 1), _chunk_rows(s, cfg.samples_per_chunk)),
                         *s.shape), compressors=_CODEC, fill_value=0)
+    slabs = {k: _ChunkAligned(a) for k, a in arrays.items()}
     index, filled = [], Counter()
     slow = 0
     for task, key in zip(tasks, keys):
@@ -168,14 +199,15 @@ def _write_store(writer: ArtifactWriter, tasks: list[FeatureTask], keys: list[st
         slow += reference_path_records(table)
         rows = table.to_pylist()
         start = filled[task.split]
-        n = len(rows)
-        for s in specs:
-            if n:
-                arrays[task.split, s.name][start:start + n] = shard_arrays[s.name]
+        if rows:
+            for s in specs:
+                slabs[task.split, s.name].append(shard_arrays[s.name])
         for i, row in enumerate(rows):
             index.append({"sample_id": f"{row['scenario_id']}-{row['ego_object_id']}",
                           "split": task.split, "sample_index": start + i} | row)
-        filled[task.split] += n
+        filled[task.split] += len(rows)
+    for slab in slabs.values():
+        slab.flush()
     frame = pl.DataFrame(index, schema_overrides={"sample_index": pl.Int64}) if index else \
         pl.DataFrame(schema={"sample_id": pl.String, "split": pl.String,
                              "sample_index": pl.Int64})
