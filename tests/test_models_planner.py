@@ -33,7 +33,8 @@ def planner_parts(codec):
     arrays = store_arrays(3, seed=5)
     torch.manual_seed(0)
     model = LatentDiffusion(TINY, SHAPES, input_statistics(arrays, "route")).eval()
-    return model, TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64), scene_batch(arrays, slice(None), "route")
+    tcodec = TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64)
+    return model, tcodec, scene_batch(arrays, slice(None), "route")
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor) -> float:

@@ -185,8 +185,8 @@ LINEAGE = {"features": "f" * 8, "latents": "l" * 8, "pca": "p" * 8}
 
 
 def _payload(model, mcfg, codec, step=7, tcfg=TrainConfig(steps=20)):
-    return model_payload(model, mcfg, tcfg, SHAPES, TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64),
-                         LINEAGE, "demo", step)
+    tcodec = TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64)
+    return model_payload(model, mcfg, tcfg, SHAPES, tcodec, LINEAGE, "demo", step)
 
 
 @pytest.mark.parametrize("kind", ["diffusion", "bc_mlp"])
@@ -224,7 +224,8 @@ def test_planner_from_checkpoint(tmp_path, codec):
     model = LatentDiffusion(TINY, SHAPES, input_statistics(arrays, "route")).eval()
     path = save_checkpoint(tmp_path / "best.pt", _payload(model, TINY, codec))
     batch = scene_batch(arrays, slice(None), "route")
-    ref = Planner(model, TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64)).sample_latents(batch, 3, 10, seed=1)
+    tcodec = TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64)
+    ref = Planner(model, tcodec).sample_latents(batch, 3, 10, seed=1)
     planner = Planner.from_checkpoint(path)
     torch.testing.assert_close(planner.sample_latents(batch, 3, 10, seed=1), ref,
                                rtol=0, atol=0)

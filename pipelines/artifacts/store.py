@@ -10,7 +10,8 @@ from typing import Any
 
 from pipelines.artifacts.digests import DIGEST_CACHE_NAME, Hasher, describe_files
 from pipelines.artifacts.errors import ArtifactError, ArtifactNotFoundError
-from pipelines.artifacts.fingerprints import FP_RE, PREFIX_RE, STAGE_RE, check_stage, fingerprint, sha256_file
+from pipelines.artifacts.fingerprints import (FP_RE, PREFIX_RE, STAGE_RE, check_stage, fingerprint,
+                                              sha256_file)
 from pipelines.artifacts.fsutil import scan_files, storage_error
 from pipelines.artifacts.manifest import MANIFEST_NAME, Manifest, artifact_dir, read_manifest
 from pipelines.artifacts.writer import ArtifactWriter

@@ -17,8 +17,9 @@ from typing import Any
 
 from pipelines.artifacts.errors import ArtifactError, ArtifactExistsError, ArtifactLockedError
 from pipelines.artifacts.fingerprints import canon, fingerprint, package_versions
-from pipelines.artifacts.fsutil import (STORAGE_ERRNOS, TMP_PREFIX, atomic_write, fsync_dir, hash_and_sync,
-                                        link_or_copy, remove_path, scan_files, storage_error)
+from pipelines.artifacts.fsutil import (STORAGE_ERRNOS, TMP_PREFIX, atomic_write, fsync_dir,
+                                        hash_and_sync, link_or_copy, remove_path, scan_files,
+                                        storage_error)
 from pipelines.artifacts.manifest import MANIFEST_NAME, Manifest, artifact_dir, read_manifest
 
 log = logging.getLogger(__name__)

@@ -25,9 +25,9 @@ tracks: `.agents`; signals: `.signals`; the traffic simulation: `.sim`):
 `generate_shards` also writes `_synthetic_truth.parquet` (one row per scenario, the columns of
 `ScenarioTruth`): the ground truth later stages test against.
 
-The records are built directly in protobuf wire format with numpy (`.wire`, `.scene`) (points and track states
-in bulk) and parsed once; `SerializeToString(deterministic=True)` of the result is what the
-shards hold.
+The records are built directly in protobuf wire format with numpy (`.wire`, `.scene`)
+(points and track states in bulk) and parsed once; `SerializeToString(deterministic=True)`
+of the result is what the shards hold.
 """
 
 from womd_curation.synthetic.config import (PRESETS, TRUTH_FILE, ScenarioTruth, SyntheticConfig,

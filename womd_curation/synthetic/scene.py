@@ -11,7 +11,8 @@ import numpy as np
 
 from womd_curation.proto import scenario_pb2 as pb
 from womd_curation.synthetic.agents import Tracks, make_agents
-from womd_curation.synthetic.config import PRESETS, ScenarioTruth, SyntheticConfig, locate, scenario_id, shard_name
+from womd_curation.synthetic.config import (PRESETS, ScenarioTruth, SyntheticConfig, locate,
+                                            scenario_id, shard_name)
 from womd_curation.synthetic.map import LAYOUTS, RoadMap, make_map, split_lengths
 from womd_curation.synthetic.sim import CURRENT_INDEX, NUM_STEPS
 from womd_curation.synthetic.wire import POINT, len_field, points, track_states, varint

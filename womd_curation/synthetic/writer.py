@@ -7,7 +7,8 @@ from dataclasses import fields, replace
 from pathlib import Path
 
 from womd_curation.proto import scenario_pb2 as pb
-from womd_curation.synthetic.config import TRUTH_FILE, ScenarioTruth, SyntheticConfig, shard_name, shard_ranges
+from womd_curation.synthetic.config import (TRUTH_FILE, ScenarioTruth, SyntheticConfig, shard_name,
+                                            shard_ranges)
 from womd_curation.synthetic.scene import generate_scenario
 from womd_curation.tfrecord import write_records
 
