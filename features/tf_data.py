@@ -24,9 +24,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import tensorflow as tf
-
 from features import numpy_iter
+
+try:
+    import tensorflow as tf
+except ImportError as e:  # optional: the core never needs TensorFlow
+    raise ImportError("features.tf_data needs TensorFlow: pip install "
+                      "'efficient-virtuoso[tf]' (tensorflow-cpu)") from e
 
 __all__ = ["dataset", "element_signature"]
 

@@ -10,20 +10,11 @@ import torch
 import zarr
 from torch.utils.data import DataLoader
 
-from features import FeatureConfig, sample_arrays
+from _sample_store import CFG, random_arrays
+from features import sample_arrays
 from features.dataset import SampleDataset, load_split
 
 N, CHUNK = 37, 8
-CFG = FeatureConfig(num_agents=4, num_map_polylines=6)
-
-
-def random_arrays(n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    out = {}
-    for spec in sample_arrays(CFG):
-        shape = (n, *spec.shape)
-        out[spec.name] = (rng.random(shape) < 0.5 if spec.dtype == np.bool_
-                          else rng.normal(size=shape).astype(spec.dtype))
-    return out
 
 
 def write_store(path, arrays, chunks=CHUNK) -> None:
@@ -37,7 +28,7 @@ def write_store(path, arrays, chunks=CHUNK) -> None:
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
-    arrays = random_arrays(N, np.random.default_rng(0))
+    arrays = random_arrays(N, seed=0)
     path = tmp_path_factory.mktemp("store") / "samples.zarr"
     write_store(path, arrays)
     return path, arrays
@@ -122,7 +113,7 @@ def test_load_split(store):
 
 
 def test_length_mismatch_is_an_error(tmp_path):
-    arrays = random_arrays(5, np.random.default_rng(2))
+    arrays = random_arrays(5, seed=2)
     arrays["future"] = arrays["future"][:4]
     write_store(tmp_path / "bad.zarr", arrays)
     with pytest.raises(ValueError, match="disagree"):
