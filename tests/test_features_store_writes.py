@@ -36,3 +36,31 @@ def test_blocks_are_written_in_whole_chunks_and_in_order(tmp_path):
     assert recording.writes == [(0, 8), (8, 16), (16, 20), (20, 23)]
     assert all(start % 4 == 0 for start, _ in recording.writes)
     assert all(stop % 4 == 0 for _, stop in recording.writes[:-1])
+
+
+def test_chunk_bytes_equal_writing_each_block_as_it_comes(tmp_path):
+    from pipelines.stages.features import _CODEC
+
+    rng = np.random.default_rng(1)
+    blocks = [rng.normal(size=(n, 5, 7)).astype(np.float32) for n in (9, 30, 2, 17, 25, 11)]
+    total = sum(len(b) for b in blocks)
+
+    def create(name: str) -> zarr.Array:
+        return zarr.create_array(tmp_path / name, shape=(total, 5, 7), chunks=(16, 5, 7),
+                                 dtype="float32", fill_value=0, compressors=_CODEC)
+
+    direct, aligned = create("direct.zarr"), create("aligned.zarr")
+    start = 0
+    for block in blocks:  # what the stage did before: one write per shard's block
+        direct[start:start + len(block)] = block
+        start += len(block)
+    writer = _ChunkAligned(aligned)
+    for block in blocks:
+        writer.append(block)
+    writer.flush()
+    chunk_files = sorted(p.relative_to(tmp_path / "direct.zarr")
+                         for p in (tmp_path / "direct.zarr" / "c").rglob("*") if p.is_file())
+    assert len(chunk_files) == 6
+    for rel in chunk_files:
+        assert (tmp_path / "aligned.zarr" / rel).read_bytes() == \
+            (tmp_path / "direct.zarr" / rel).read_bytes(), rel
