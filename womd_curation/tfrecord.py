@@ -13,6 +13,12 @@ on the next position that holds an intact record (header CRC and data CRC both m
 chance match of two CRC32Cs is ~2**-64), so every intact record after a corrupt stretch is
 still read. A truncated or corrupt GZIP stream yields the records of what could be
 decompressed, then the error.
+
+Open files: a plain shard is read through an ``mmap`` (which keeps its own descriptor; the
+file itself is closed once mapped). The map is closed when the generator ends (exhausted,
+closed, dropped or collected) and before an error raised by the reader propagates. It is
+never exported beyond a call (records are bytes; see ``framing``), so closing it cannot fail,
+however long a traceback or a profiler keeps the reader's frames.
 """
 
 from __future__ import annotations
@@ -113,13 +119,19 @@ def read_records(path: str | os.PathLike, check_crc: bool = True,
                                       retries=retries)
     else:
         records = _read_records(storage.local_path(path), check_crc, resync=skip_corrupt)
-    for record in records:
-        if record.error is not None and not skip_corrupt:
-            raise record.error
-        yield record
+    try:
+        for record in records:
+            if record.error is not None and not skip_corrupt:
+                raise record.error
+            yield record
+    finally:
+        # Now, not when the last reference to `records` goes: whoever holds this frame (the
+        # traceback of the error raised here, a profiler's sample) keeps its locals, hence
+        # `records` and its open map, alive.
+        records.close()
 
 
-def _resync(buf, view: memoryview, start: int, size: int) -> int | None:
+def _resync(buf, start: int, size: int) -> int | None:
     """The first position >= start where an intact record (both CRCs) begins, or None.
 
     Vectorised: a position is a candidate when its length bytes 4..7 are zero (a record under
@@ -129,27 +141,28 @@ def _resync(buf, view: memoryview, start: int, size: int) -> int | None:
     """
     last = size - _HEADER.size - _FOOTER.size  # the last position a record can start at
     for cand in header_candidates(buf, start, last):
-        length, _ = _header_at(buf, view, cand, size)
+        length, _ = _header_at(buf, cand, size)
         if length is None:
             continue
         start_data = cand + _HEADER.size
         (data_crc,) = _FOOTER.unpack_from(buf, start_data + length)
-        if masked_crc32c(view[start_data:start_data + length]) == data_crc:
+        if masked_crc32c(buf[start_data:start_data + length]) == data_crc:
             return cand
     return None
 
 
 def _read_records(path: str | os.PathLike, check_crc: bool, resync: bool) -> Iterator[RawRecord]:
     path = Path(path)
+    # buf is bytes or an mmap; neither is exported past a call (a slice of an mmap is bytes),
+    # so close() below cannot meet a live export.
     buf, gzip_error = _open_bytes(path)
-    view = memoryview(buf)
     size = len(buf)
     pos = 0
     index = 0
     try:
         while pos < size:
             if check_crc:
-                length, cause = _header_at(buf, view, pos, size)
+                length, cause = _header_at(buf, pos, size)
             elif size - pos < _HEADER.size:
                 length, cause = None, f"truncated record header ({size - pos} of 12 bytes)"
             else:
@@ -157,7 +170,7 @@ def _read_records(path: str | os.PathLike, check_crc: bool, resync: bool) -> Ite
                 cause = (None if pos + _HEADER.size + length + _FOOTER.size <= size else
                          f"truncated record: {length} data bytes announced")
             if cause is not None:
-                nxt = _resync(buf, view, pos + 1, size) if resync and check_crc else None
+                nxt = _resync(buf, pos + 1, size) if resync and check_crc else None
                 if nxt is not None:
                     cause += f"; {nxt - pos} bytes skipped to the next intact record at byte {nxt}"
                 elif gzip_error is not None and "truncated" in cause:  # cut short by it
@@ -172,7 +185,7 @@ def _read_records(path: str | os.PathLike, check_crc: bool, resync: bool) -> Ite
                 continue
             start = pos + _HEADER.size
             end = start + length
-            data = bytes(view[start:end])
+            data = buf[start:end]  # bytes: the record's own copy
             (data_crc,) = _FOOTER.unpack_from(buf, end)
             if check_crc and masked_crc32c(data) != data_crc:
                 yield _bad(path, "data CRC mismatch (corrupt record)", pos, index)
@@ -183,7 +196,6 @@ def _read_records(path: str | os.PathLike, check_crc: bool, resync: bool) -> Ite
         if gzip_error is not None:
             yield _bad(path, f"{gzip_error} after {size} uncompressed bytes", size, index)
     finally:
-        view.release()
         if isinstance(buf, mmap.mmap):
             buf.close()
 

@@ -175,7 +175,7 @@ def _frame_problem(w: _Window, pos: int, length: int | None, check_crc: bool) ->
         return f"truncated record header ({avail} of 12 bytes)"
     if check_crc:
         local = pos - w.base
-        _, cause = _header_at(w.buf, memoryview(w.buf), local, len(w.buf))
+        _, cause = _header_at(w.buf, local, len(w.buf))
         return cause
     if pos + _HEADER.size + length + _FOOTER.size > w.end:
         return f"truncated record: {length} data bytes announced"
