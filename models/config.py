@@ -12,6 +12,7 @@ from typing import Any
 
 MODELS = ("diffusion", "bc_mlp")
 GOALS = ("route", "endpoint", "none")
+PREDICTIONS = ("epsilon", "v", "x0")
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,12 @@ class ModelConfig:
         schedule_s: the cosine schedule's offset s (Nichol & Dhariwal).
         beta_min, beta_max: betas are clipped to [beta_min, beta_max].
         bc_hidden: hidden width of the BC-MLP head.
+        prediction: what the denoiser predicts: "epsilon" (the noise: the paper's), "v"
+            (v = sqrt(alpha_bar) eps - sqrt(1 - alpha_bar) z0, Salimans & Ho 2022: z0 stays
+            finite at t = T - 1, where alpha_bar ~ 1e-8) or "x0" (z0 itself).
+        latent_scale: the model diffuses latent_scale * z_norm (and the sampler clips to
+            +-latent_scale): z_norm's per-component min/max scaling leaves a std of ~0.2-0.45,
+            so at 1 the signal is far weaker than the noise at every t (LDM's scale factor).
     """
 
     model: str = "diffusion"
@@ -54,8 +61,14 @@ class ModelConfig:
     beta_min: float = 0.0
     beta_max: float = 0.999
     bc_hidden: int = 512
+    prediction: str = "epsilon"
+    latent_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        if not self.latent_scale > 0:
+            raise ValueError(f"latent_scale must be > 0, got {self.latent_scale}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
         if self.model not in MODELS:
             raise ValueError(f"model must be one of {MODELS}, got {self.model!r}")
         if self.goal not in GOALS:
@@ -97,6 +110,11 @@ class TrainConfig:
         precision: "fp32", or "bf16" (forward and loss under torch.autocast with bfloat16:
             about 2x faster on CPUs with AMX / AVX512-BF16 and on recent GPUs; slower where
             bfloat16 is emulated).
+        ema_decay: decay of the exponential moving average of the weights (0 = no EMA);
+            warmed up as min(ema_decay, (1 + n) / (10 + n)) after n updates. With EMA the
+            validation loss, best.pt and every inference use the averaged weights.
+        noise_draws: (t, noise) draws per encoded scene and step: the encoder (most of a
+            step's cost) runs once per scene, the denoiser on M draws.
     """
 
     steps: int = 300_000
@@ -112,10 +130,16 @@ class TrainConfig:
     log_every: int = 100
     seed: int = 0
     precision: str = "fp32"
+    ema_decay: float = 0.0
+    noise_draws: int = 1
 
     def __post_init__(self) -> None:
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.noise_draws < 1:
+            raise ValueError(f"noise_draws must be >= 1, got {self.noise_draws}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -133,23 +157,40 @@ def _known(cls: type, d: dict[str, Any]) -> dict[str, Any]:
     return dict(d)
 
 
-PRESETS = ("paper", "demo")
+PRESETS = ("tuned", "paper", "demo", "demo_paper")
+
+# The method levers picked on the validation split of the demo chain (README, "The planner
+# study"); "paper" and "demo_paper" keep the paper's method: epsilon, no EMA, one draw.
+TUNED_METHOD = {"prediction": "v", "latent_scale": 1.0, "ema_decay": 0.999, "noise_draws": 4}
+PAPER_METHOD = {"prediction": "epsilon", "latent_scale": 1.0, "ema_decay": 0.0,
+                "noise_draws": 1}
 
 
 def preset(name: str, model: str = "diffusion", goal: str = "route",
            goal_dropout: float = 0.1) -> tuple[ModelConfig, TrainConfig]:
-    """The named configuration: "paper" (the paper's architecture and optimisation) or
-    "demo" (a small encoder, 16 map tokens, a 256-wide denoiser and 3000 steps at batch 128
-    with lr 1e-3 in one cosine cycle: learns the demo's synthetic data in minutes on 2 CPU
-    cores)."""
-    base = ModelConfig(model=model, goal=goal, goal_dropout=goal_dropout)
-    if name == "paper":
-        return base, TrainConfig()
-    if name == "demo":
-        m = replace(base, d_model=64, num_heads=4, ff_dim=256, num_map_polylines=16,
-                    time_dim=64, denoiser_hidden=256, bc_hidden=256)
-        t = TrainConfig(steps=3000, batch_size=128, lr=1e-3, restart_period=3000,
-                        eta_min=1e-5, checkpoint_every=500, val_every=500, val_samples=1024,
-                        log_every=100)
-        return m, t
-    raise ValueError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    """The named configuration.
+
+    "paper": the paper's architecture and optimisation, its method exactly (epsilon
+    prediction, no EMA). "tuned": the same architecture and optimisation with the method
+    levers validation picked (TUNED_METHOD). "demo": a small encoder, 16 map tokens, a
+    256-wide denoiser, lr 1e-3 in one cosine cycle and the tuned levers: learns the demo's
+    synthetic data in minutes on 2 CPU cores. "demo_paper": the demo's size with the paper's
+    method.
+    """
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    method = PAPER_METHOD if name in ("paper", "demo_paper") else TUNED_METHOD
+    base = ModelConfig(model=model, goal=goal, goal_dropout=goal_dropout,
+                       prediction=method["prediction"], latent_scale=method["latent_scale"])
+    train = TrainConfig(ema_decay=method["ema_decay"], noise_draws=method["noise_draws"])
+    if name in ("paper", "tuned"):
+        return base, train
+    m = replace(base, d_model=64, num_heads=4, ff_dim=256, num_map_polylines=16,
+                time_dim=64, denoiser_hidden=256, bc_hidden=256)
+    t = replace(train, steps=DEMO_STEPS, batch_size=128, lr=1e-3, restart_period=DEMO_STEPS,
+                eta_min=1e-5, checkpoint_every=500, val_every=500, val_samples=1024,
+                log_every=100)
+    return m, t
+
+
+DEMO_STEPS = 3000

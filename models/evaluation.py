@@ -18,7 +18,7 @@ from torch import Tensor
 
 from models.baselines import constant_velocity_from_history
 from models.inputs import SCENE_ARRAYS, scene_batch
-from models.metrics import displacement_metrics, womd_metrics
+from models.metrics import displacement_metrics, spread_metrics, womd_metrics
 from models.networks import BCMLP
 from models.planner import Planner
 
@@ -41,12 +41,13 @@ def bc_predict(model: BCMLP, goal_mode: str = "use") -> Predict:
 
 
 def diffusion_predict(planner: Planner, k: int, num_steps: int | None, seed: int,
-                      goal_mode: str = "use") -> Predict:
+                      goal_mode: str = "use", noise_scale: float = 1.0,
+                      guidance: float = 0.0) -> Predict:
     """Samples K futures; the noise of a batch is seeded with seed + its first row."""
     def predict(batch: dict[str, Tensor], arrays: Mapping[str, np.ndarray],
                 start: int) -> np.ndarray:
         out = planner.sample(batch, k=k, num_steps=num_steps, seed=seed + start,
-                             goal_mode=goal_mode)
+                             goal_mode=goal_mode, noise_scale=noise_scale, guidance=guidance)
         return out.cpu().double().numpy()
     return predict
 
@@ -64,6 +65,7 @@ def score(pred: np.ndarray, arrays: Mapping[str, np.ndarray], rows: slice | np.n
         metrics = displacement_metrics(p, gt, valid)
         metrics.pop("best_k_ade")
         metrics.update(womd_metrics(p, gt, valid, heading, speed))
+        metrics.update(spread_metrics(p, gt, valid))
         out[k] = metrics
     return out
 

@@ -105,6 +105,22 @@ def displacement_metrics(
     return {"min_ade": min_ade, "min_fde": fde, "miss": miss, "best_k_ade": best_k}
 
 
+def spread_metrics(pred: np.ndarray, gt: np.ndarray, gt_valid: np.ndarray
+                   ) -> dict[str, np.ndarray]:
+    """How the K samples sit around the truth, (B,) each:
+
+    - ``mean_ade``: ADE of the samples' mean trajectory (is the distribution centred?);
+    - ``sample_ade``: a sample's ADE, averaged over the K;
+    - ``spread``: mean distance of a sample from the samples' mean, over all steps.
+    """
+    _check_shapes(pred, gt, gt_valid)
+    mean = pred.mean(axis=1, keepdims=True)
+    mean_ade = _masked_mean_over_steps(_errors(mean, gt), gt_valid)[:, 0]
+    sample_ade = _masked_mean_over_steps(_errors(pred, gt), gt_valid).mean(axis=1)
+    spread = np.linalg.norm(pred - mean, axis=-1).mean(axis=(1, 2))
+    return {"mean_ade": mean_ade, "sample_ade": sample_ade, "spread": spread}
+
+
 def speed_scale(speed: np.ndarray | float) -> np.ndarray:
     """WOMD miss-threshold scale from the current speed (m/s), same shape as ``speed``.
 

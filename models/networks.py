@@ -1,7 +1,8 @@
 """The trainable models: the latent diffusion planner and the BC-MLP baseline.
 
 Both share the StateEncoder. :class:`LatentDiffusion` learns to predict the noise added to a
-trajectory's 16-d z_norm latent (loss: MSE between true and predicted noise);
+trajectory's 16-d z_norm latent (loss: MSE between true and predicted noise; or v, or z0:
+``ModelConfig.prediction``);
 :class:`BCMLP` regresses the isotropically normalised future (80 x 2 in [-1, 1]) directly.
 """
 
@@ -56,27 +57,47 @@ class LatentDiffusion(nn.Module):
         self.schedule = NoiseSchedule(config.num_train_timesteps, config.schedule_s,
                                       config.beta_min, config.beta_max)
 
-    def predict_noise(self, z_t: Tensor, t: Tensor, scene: Tensor) -> Tensor:
-        """z_t (B, 16), t (B,) int, scene (B, d_model) -> predicted noise (B, 16)."""
+    def predict(self, z_t: Tensor, t: Tensor, scene: Tensor) -> Tensor:
+        """z_t (B, 16), t (B,) int, scene (B, d_model) -> the denoiser's output (B, 16): the
+        noise, v or z0, as config.prediction says."""
         return self.denoiser(z_t, self.time_embedding(t), scene)
 
+    def target(self, z0: Tensor, noise: Tensor, t: Tensor) -> Tensor:
+        """What the denoiser learns to output for (z0, noise, t); all (B, 16) but t (B,)."""
+        p = self.config.prediction
+        if p == "epsilon":
+            return noise
+        if p == "x0":
+            return z0
+        a = self.schedule.sqrt_alphas_cumprod[t].unsqueeze(-1)
+        b = self.schedule.sqrt_one_minus_alphas_cumprod[t].unsqueeze(-1)
+        return a * noise - b * z0
+
     def loss(self, batch: Mapping[str, Tensor], z0: Tensor, t: Tensor | None = None,
-             noise: Tensor | None = None, drop_goal: Tensor | None = None) -> Tensor:
-        """MSE between the noise and its prediction; t and noise are drawn when not given.
+             noise: Tensor | None = None, drop_goal: Tensor | None = None,
+             noise_draws: int = 1) -> Tensor:
+        """MSE between the target (config.prediction) and its prediction; t and noise are
+        drawn when not given.
 
         Args:
             batch: scene batch; z0: (B, 16) z_norm latents of the futures.
-            t: (B,) timesteps in [0, T); noise: (B, 16).
+            t: (B * M,) timesteps in [0, T); noise: (B * M, 16); row i * M + j is sample i's
+                j-th draw.
             drop_goal: (B,) bool, samples trained with the no-goal embedding.
+            noise_draws: M, (t, noise) draws per sample: the scene is encoded once.
         """
+        scene = self.encoder(batch, drop_goal=drop_goal)
+        z0 = z0 * self.config.latent_scale
+        if noise_draws > 1:
+            scene = scene.repeat_interleave(noise_draws, dim=0)
+            z0 = z0.repeat_interleave(noise_draws, dim=0)
         b = z0.shape[0]
         if t is None:
             t = torch.randint(0, self.schedule.num_timesteps, (b,), device=z0.device)
         if noise is None:
             noise = torch.randn_like(z0)
         z_t = self.schedule.add_noise(z0, noise, t)
-        scene = self.encoder(batch, drop_goal=drop_goal)
-        return F.mse_loss(self.predict_noise(z_t, t, scene), noise)
+        return F.mse_loss(self.predict(z_t, t, scene), self.target(z0, noise, t))
 
 
 class BCMLP(nn.Module):

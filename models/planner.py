@@ -30,7 +30,8 @@ class Planner:
                  sampler: str = "ddim", eta: float = 0.0, clip_sample: bool = True) -> None:
         self.model = model.eval()
         self.codec = codec
-        self.sampler = make_sampler(sampler, model.schedule.alphas_cumprod, eta, clip_sample)
+        self.sampler = make_sampler(sampler, model.schedule.alphas_cumprod, eta, clip_sample,
+                                    model.config.prediction, model.config.latent_scale)
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, device: torch.device | str = "cpu",
@@ -48,27 +49,43 @@ class Planner:
 
     @torch.no_grad()
     def sample_latents(self, batch: Mapping[str, Tensor], k: int = 20,
-                       num_steps: int | None = 100,
-                       seed: int = 0, goal_mode: str = "use") -> Tensor:
+                       num_steps: int | None = 100, seed: int = 0, goal_mode: str = "use",
+                       noise_scale: float = 1.0, guidance: float = 0.0) -> Tensor:
         """z_norm samples (B, K, 16); `goal_mode` "use", "drop" (the no-goal embedding) or
         "zero" (the goal embedding zeroed); num_steps None: all T (DDPM). Seeded: same batch and
-        seed, same samples."""
+        seed, same samples.
+
+        noise_scale multiplies the initial noise z_T (a sampling temperature; 1 = the model's
+        distribution). guidance w > 0 is classifier-free guidance on the goal: the output is
+        (1 + w) out(goal) - w out(no-goal embedding), which doubles the denoiser's cost.
+        """
         model = self.model
         scene = model.encoder(batch, goal_mode=goal_mode)                    # (B, d)
         b = scene.shape[0]
         cond = model.denoiser.condition(scene).repeat_interleave(k, dim=0)   # (B*K, hidden)
+        if guidance:
+            free = model.encoder(batch, goal_mode="drop")
+            cond = torch.cat([cond, model.denoiser.condition(free).repeat_interleave(k, dim=0)])
         generator = torch.Generator(device=self.device).manual_seed(int(seed))
         z = torch.randn((b * k, model.config.latent_dim), generator=generator,
-                        device=self.device)
+                        device=self.device) * noise_scale
         self.sampler.set_timesteps(num_steps)
         for t in self.sampler.timesteps:
             t_emb = model.time_embedding(t.reshape(1).to(self.device))          # (1, time_dim)
-            eps = model.denoiser.forward_conditioned(z, cond + model.denoiser.time_bias(t_emb))
-            z = self.sampler.step(eps, int(t), z, generator)
-        return z.reshape(b, k, -1)
+            bias = cond + model.denoiser.time_bias(t_emb)
+            if guidance:
+                out_goal, out_free = model.denoiser.forward_conditioned(
+                    torch.cat([z, z]), bias).chunk(2)
+                out = (1 + guidance) * out_goal - guidance * out_free
+            else:
+                out = model.denoiser.forward_conditioned(z, bias)
+            z = self.sampler.step(out, int(t), z, generator)
+        return (z / model.config.latent_scale).reshape(b, k, -1)
 
     @torch.no_grad()
     def sample(self, batch: Mapping[str, Tensor], k: int = 20, num_steps: int | None = 100,
-               seed: int = 0, goal_mode: str = "use") -> Tensor:
+               seed: int = 0, goal_mode: str = "use", noise_scale: float = 1.0,
+               guidance: float = 0.0) -> Tensor:
         """Futures in metres, ego frame, (B, K, 80, 2)."""
-        return self.codec.decode(self.sample_latents(batch, k, num_steps, seed, goal_mode))
+        return self.codec.decode(self.sample_latents(batch, k, num_steps, seed, goal_mode,
+                                                     noise_scale, guidance))

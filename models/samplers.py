@@ -10,6 +10,12 @@ Timestep spacing "trailing" (the default): N steps evenly spaced from T - 1 down
 round(T - i T / N) - 1 for i = 0 .. N-1, so the first step starts at the fully noised end and
 N = T visits every timestep (the DDPM order). "leading" is diffusers' older default,
 i * (T // N) reversed. The coefficients are computed in float64 from alphas_cumprod.
+
+``prediction`` says what the model outputs: "epsilon" (the noise), "v" (sqrt(alpha_bar) eps -
+sqrt(1 - alpha_bar) z0) or "x0"; every step turns it into the pair (z0, eps) first. With
+epsilon, z0 = (z_t - sqrt(1 - alpha_bar) eps) / sqrt(alpha_bar) divides the model's error by
+sqrt(alpha_bar) ~ 1e-4 at t = T - 1 of the cosine schedule (T = 500): only clipping keeps it
+finite. With v or x0, z0 is a bounded function of the output at every t.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import torch
 from torch import Tensor
 
 SPACINGS = ("trailing", "leading")
+PREDICTIONS = ("epsilon", "v", "x0")
 
 
 @dataclass(frozen=True)
@@ -32,8 +39,11 @@ class DDIMConfig:
     clip_sample: bool = True
     clip_range: float = 1.0
     timestep_spacing: str = "trailing"
+    prediction: str = "epsilon"
 
     def __post_init__(self) -> None:
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}")
         if self.timestep_spacing not in SPACINGS:
             raise ValueError(f"timestep_spacing must be one of {SPACINGS}")
         if self.eta < 0:
@@ -44,6 +54,11 @@ class DDIMConfig:
 class DDPMConfig:
     clip_sample: bool = True
     clip_range: float = 1.0
+    prediction: str = "epsilon"
+
+    def __post_init__(self) -> None:
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}")
 
 
 def _noise(sample: Tensor, generator: torch.Generator | None) -> Tensor:
@@ -68,13 +83,20 @@ class _Sampler:
         ts = [int(t) for t in timesteps]
         self._prev = dict(zip(ts, ts[1:] + [-1]))
 
-    def _predict_z0(self, eps: Tensor, t_ab: float, sample: Tensor, clip: bool,
-                    clip_range: float) -> tuple[Tensor, Tensor]:
-        """(z0, eps) from the noise prediction; eps is made consistent with a clipped z0."""
-        z0 = (sample - (1 - t_ab) ** 0.5 * eps) / t_ab ** 0.5
+    def _predict_z0(self, output: Tensor, t_ab: float, sample: Tensor, prediction: str,
+                    clip: bool, clip_range: float) -> tuple[Tensor, Tensor]:
+        """(z0, eps) from the model output; eps is made consistent with a clipped z0."""
+        a, b = t_ab ** 0.5, (1 - t_ab) ** 0.5
+        if prediction == "epsilon":
+            z0, eps = (sample - b * output) / a, output
+        elif prediction == "v":
+            z0, eps = a * sample - b * output, b * sample + a * output
+        else:
+            z0 = output
+            eps = (sample - a * z0) / b
         if clip:
             z0 = z0.clamp(-clip_range, clip_range)
-            eps = (sample - t_ab ** 0.5 * z0) / (1 - t_ab) ** 0.5
+            eps = (sample - a * z0) / b
         return z0, eps
 
 
@@ -101,10 +123,11 @@ class DDIMSampler(_Sampler):
 
     def step(self, model_output: Tensor, timestep: int, sample: Tensor,
              generator: torch.Generator | None = None) -> Tensor:
-        """z_{t_prev} from z_t = sample and the predicted noise model_output."""
+        """z_{t_prev} from z_t = sample and the model's output (noise, v or z0)."""
         c = self.config
         ab, ab_prev = self._alpha_bars(timestep)
-        z0, eps = self._predict_z0(model_output, ab, sample, c.clip_sample, c.clip_range)
+        z0, eps = self._predict_z0(model_output, ab, sample, c.prediction, c.clip_sample,
+                                   c.clip_range)
         sigma = c.eta * ((1 - ab_prev) / (1 - ab) * (1 - ab / ab_prev)) ** 0.5
         direction = max(1 - ab_prev - sigma ** 2, 0.0) ** 0.5 * eps
         prev = ab_prev ** 0.5 * z0 + direction
@@ -133,7 +156,8 @@ class DDPMSampler(_Sampler):
         c = self.config
         ab, ab_prev = self._alpha_bars(timestep)
         beta = 1 - ab / ab_prev
-        z0, _ = self._predict_z0(model_output, ab, sample, c.clip_sample, c.clip_range)
+        z0, _ = self._predict_z0(model_output, ab, sample, c.prediction, c.clip_sample,
+                                 c.clip_range)
         mean = (ab_prev ** 0.5 * beta / (1 - ab)) * z0 \
             + ((1 - beta) ** 0.5 * (1 - ab_prev) / (1 - ab)) * sample
         if int(timestep) == 0:
@@ -143,10 +167,15 @@ class DDPMSampler(_Sampler):
 
 
 def make_sampler(name: str, alphas_cumprod: Tensor, eta: float = 0.0,
-                 clip_sample: bool = True) -> DDIMSampler | DDPMSampler:
-    """"ddim" or "ddpm"."""
+                 clip_sample: bool = True, prediction: str = "epsilon",
+                 clip_range: float = 1.0) -> DDIMSampler | DDPMSampler:
+    """"ddim" or "ddpm", for a model that outputs `prediction`."""
     if name == "ddim":
-        return DDIMSampler(alphas_cumprod, DDIMConfig(eta=eta, clip_sample=clip_sample))
+        return DDIMSampler(alphas_cumprod, DDIMConfig(eta=eta, clip_sample=clip_sample,
+                                                      clip_range=clip_range,
+                                                      prediction=prediction))
     if name == "ddpm":
-        return DDPMSampler(alphas_cumprod, DDPMConfig(clip_sample=clip_sample))
+        return DDPMSampler(alphas_cumprod, DDPMConfig(clip_sample=clip_sample,
+                                                      clip_range=clip_range,
+                                                      prediction=prediction))
     raise ValueError(f"sampler must be 'ddim' or 'ddpm', got {name!r}")

@@ -1,5 +1,6 @@
 """The training loop: AdamW + CosineAnnealingWarmRestarts, gradient clipping, goal dropout,
-a fixed validation set, resumable full-state checkpoints and a best checkpoint.
+an optional EMA of the weights, a fixed validation set, resumable full-state checkpoints and
+a best checkpoint.
 
 Resumption is exact on CPU: batch `step` comes from models.data.BatchOrder (a function of the
 seed and the step), and the checkpoint holds the model, optimiser, scheduler and RNG states,
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.optim.swa_utils import AveragedModel
 
 from latent.torch_codec import TorchTrajectoryCodec
 from models.checkpoint import (check_matches, load_checkpoint, model_payload,
@@ -50,6 +52,17 @@ def fixed_validation(data: SplitData, config: ModelConfig, num: int, seed: int
     t = torch.randint(0, config.num_train_timesteps, (n,), generator=g)
     noise = torch.randn((n, config.latent_dim), generator=g)
     return ValidationSet(np.arange(n), t, noise)
+
+
+def ema_update(decay: float) -> Callable[[list[Tensor], list[Tensor], Tensor], None]:
+    """AveragedModel's multi_avg_fn: avg <- d avg + (1 - d) current with the warm-up
+    d = min(decay, (1 + n) / (10 + n)) after n updates (early averages forget the random
+    initialisation quickly)."""
+    def update(averaged: list[Tensor], current: list[Tensor], n: Tensor) -> None:
+        n_ = float(n)
+        d = min(decay, (1 + n_) / (10 + n_))
+        torch._foreach_lerp_(averaged, current, 1 - d)
+    return update
 
 
 @dataclass
@@ -87,6 +100,8 @@ class Trainer:
         self.val_reader = MapReader(val) if val is not None else None
         self.val_set = (fixed_validation(val, model_config, config.val_samples, config.seed + 1)
                         if val is not None and len(val) else None)
+        self.ema = (AveragedModel(self.model, multi_avg_fn=ema_update(config.ema_decay),
+                                  use_buffers=True) if config.ema_decay > 0 else None)
         self.optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr,
                                            weight_decay=config.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
@@ -102,15 +117,21 @@ class Trainer:
                   for k in ("z_norm", "future", "future_valid")}
         return scene, target
 
-    def _loss(self, scene: dict[str, Tensor], target: dict[str, Tensor],
+    @property
+    def inference_model(self) -> nn.Module:
+        """The weights validated, saved as best.pt and used for sampling: the EMA if any."""
+        return self.model if self.ema is None else self.ema.module
+
+    @staticmethod
+    def _loss(model: nn.Module, scene: dict[str, Tensor], target: dict[str, Tensor],
               drop_goal: Tensor | None, t: Tensor | None = None,
-              noise: Tensor | None = None) -> Tensor:
-        if isinstance(self.model, LatentDiffusion):
-            return self.model.loss(scene, target["z_norm"], t=t, noise=noise,
-                                   drop_goal=drop_goal)
-        assert isinstance(self.model, BCMLP)
-        return self.model.loss(scene, target["future"], target["future_valid"],
-                               drop_goal=drop_goal)
+              noise: Tensor | None = None, noise_draws: int = 1) -> Tensor:
+        if isinstance(model, LatentDiffusion):
+            return model.loss(scene, target["z_norm"], t=t, noise=noise,
+                              drop_goal=drop_goal, noise_draws=noise_draws)
+        assert isinstance(model, BCMLP)
+        return model.loss(scene, target["future"], target["future_valid"],
+                          drop_goal=drop_goal)
 
     def _train_step(self, step: int) -> float:
         self.model.train()
@@ -121,12 +142,15 @@ class Trainer:
             drop = torch.rand(b, device=self.device) < self.mcfg.goal_dropout
         with torch.autocast(self.device.type, dtype=torch.bfloat16,
                             enabled=self.cfg.precision == "bf16"):
-            loss = self._loss(scene, target, drop)
+            loss = self._loss(self.model, scene, target, drop,
+                              noise_draws=self.cfg.noise_draws)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip_norm)
         self.optimizer.step()
         self.scheduler.step()
+        if self.ema is not None:
+            self.ema.update_parameters(self.model)
         return float(loss.detach())
 
     @torch.no_grad()
@@ -134,14 +158,14 @@ class Trainer:
         """Mean loss over the fixed validation set (eval mode, goal used, fixed draws)."""
         if self.val_set is None or self.val is None or self.val_reader is None:
             return None
-        self.model.eval()
+        model = self.inference_model.eval()
         total, count = 0.0, 0
         vs = self.val_set
         for start in range(0, len(vs.positions), 256):
             pos = vs.positions[start:start + 256]
             scene, target = self._batch(self.val, pos, self.val_reader)
             sl = slice(start, start + len(pos))
-            loss = self._loss(scene, target, None, vs.t[sl].to(self.device),
+            loss = self._loss(model, scene, target, None, vs.t[sl].to(self.device),
                               vs.noise[sl].to(self.device))
             total += float(loss) * len(pos)
             count += len(pos)
@@ -149,8 +173,8 @@ class Trainer:
 
     # -- checkpoints -----------------------------------------------------------------------
     def _payload(self, step: int) -> dict[str, Any]:
-        return model_payload(self.model, self.mcfg, self.cfg, self.shapes, self.codec,
-                             self.lineage, self.preset, step)
+        return model_payload(self.inference_model, self.mcfg, self.cfg, self.shapes,
+                             self.codec, self.lineage, self.preset, step)
 
     def _save_full(self, state: TrainResult, running: tuple[float, int]) -> None:
         payload = self._payload(state.step)
@@ -161,6 +185,8 @@ class Trainer:
                        scheduler=self.scheduler.state_dict(), rng=rng,
                        history=state.history, best_val_loss=state.best_val_loss,
                        running_loss=[running[0], running[1]])
+        if self.ema is not None:
+            payload.update(train_model=self.model.state_dict(), ema=self.ema.state_dict())
         save_checkpoint(self.dir / LATEST, payload)
 
     def _resume(self) -> tuple[TrainResult, tuple[float, int]] | None:
@@ -169,7 +195,9 @@ class Trainer:
             return None
         payload = load_checkpoint(path)
         check_matches(payload, path, self.mcfg, self.cfg)
-        self.model.load_state_dict(payload["model"])
+        self.model.load_state_dict(payload["train_model" if self.ema else "model"])
+        if self.ema is not None:
+            self.ema.load_state_dict(payload["ema"])
         self.optimizer.load_state_dict(payload["optimizer"])
         self.scheduler.load_state_dict(payload["scheduler"])
         torch.set_rng_state(payload["rng"]["torch"])

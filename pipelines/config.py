@@ -27,6 +27,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from models.config import PREDICTIONS, PRESETS
+
 DEFAULTS_RESOURCE = "pipeline.toml"
 
 MAP_FEATURE_TYPES = ("lane", "road_line", "road_edge", "stop_sign", "crosswalk",
@@ -59,7 +61,11 @@ CONSTRAINTS: dict[str, dict[str, Any]] = {
     "stats.fit_split": {"min_len": 1},
     "pca.n_components": {"min": 1},
     "pca.chunk_size": {"min": 1},
-    "train.preset": {"choices": ("paper", "demo")},
+    "train.preset": {"choices": PRESETS},
+    "train.prediction": {"choices": ("preset",) + PREDICTIONS},
+    "train.ema_decay": {"min": -1.0, "below": 1.0},
+    "train.noise_draws": {"min": 0},
+    "train.latent_scale": {"min": 0.0},
     "train.model": {"choices": ("diffusion", "bc_mlp")},
     "train.goal": {"choices": ("route", "endpoint", "none")},
     "train.goal_dropout": {"min": 0.0, "max": 1.0},
@@ -70,13 +76,15 @@ CONSTRAINTS: dict[str, dict[str, Any]] = {
     "train.precision": {"choices": ("fp32", "bf16")},
     "evaluate.experiment": {"choices": ("main", "sweep", "ablation", "all")},
     "evaluate.split": {"min_len": 1},
-    "evaluate.train_preset": {"choices": ("train", "paper", "demo")},
+    "evaluate.train_preset": {"choices": ("train",) + PRESETS},
     "evaluate.k": {"min": 1},
     "evaluate.k_womd": {"min": 1},
     "evaluate.sampler": {"choices": ("ddim", "ddpm")},
     "evaluate.num_steps": {"min": 1},
     "evaluate.sweep_steps": {"min": 1, "min_len": 1},
     "evaluate.eta": {"min": 0.0},
+    "evaluate.init_noise_scale": {"above": 0.0},
+    "evaluate.guidance_weight": {"min": 0.0},
     "evaluate.batch_scenes": {"min": 1},
     "evaluate.max_samples": {"min": 0},
     "evaluate.fanout_scenes": {"min": 0},

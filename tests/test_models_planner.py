@@ -85,7 +85,7 @@ def test_planner_equals_the_unfolded_loop(planner_parts, eta, goal_mode):
         scene = model.encoder(batch, goal_mode=goal_mode).repeat_interleave(k, dim=0)
         z = torch.randn((b * k, 16), generator=g)
         for t in sampler.timesteps:
-            eps = model.predict_noise(z, t.expand(b * k), scene)
+            eps = model.predict(z, t.expand(b * k), scene)
             z = sampler.step(eps, int(t), z, g)
     assert _rel(got.reshape(b * k, 16), z) < 1e-5
 

@@ -208,8 +208,8 @@ def test_checkpoint_round_trip(tmp_path, codec, kind):
     with torch.no_grad():
         if kind == "diffusion":
             z, t = torch.randn(5, 16), torch.tensor([0, 3, 99, 250, 499])
-            ref = model.predict_noise(z, t, model.encoder(batch))
-            out = restored.predict_noise(z, t, restored.encoder(batch))
+            ref = model.predict(z, t, model.encoder(batch))
+            out = restored.predict(z, t, restored.encoder(batch))
         else:
             ref, out = model.predict(batch), restored.predict(batch)   # metres: iso bounds
     torch.testing.assert_close(out, ref, rtol=0, atol=0)
@@ -283,13 +283,14 @@ class Killed(Exception):
     pass
 
 
-def _trainer(store: Store, codec, directory: Path, cls=Trainer, model_cfg=RESUME_MODEL):
+def _trainer(store: Store, codec, directory: Path, cls=Trainer, model_cfg=RESUME_MODEL,
+             train_cfg=TRAIN_CFG):
     train = load_split_data(store.group, store.z, np.arange(30) < 20)
     val = load_split_data(store.group, store.z, np.arange(30) >= 20)
     torch.manual_seed(TRAIN_CFG.seed)                          # as the train stage does
     model = build_model(model_cfg, SHAPES, input_statistics(train.small | {
         "map": train.map_in_memory[0], "map_valid": train.map_in_memory[1]}, "route"), ISO)
-    return cls(model, model_cfg, TRAIN_CFG, train, val, directory,
+    return cls(model, model_cfg, train_cfg, train, val, directory,
                TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64), SHAPES, LINEAGE, "demo")
 
 
@@ -297,10 +298,16 @@ def _curve(history):
     return [(r["step"], r["loss"], r.get("val_loss"), r["lr"]) for r in history]
 
 
-@pytest.mark.parametrize("kind", ["diffusion", "bc_mlp"])
-def test_killed_run_resumes_onto_the_same_curve(tmp_path, store, codec, kind):
-    mcfg = replace(RESUME_MODEL, model=kind)
-    full = _trainer(store, codec, tmp_path / "a", model_cfg=mcfg).run()
+# the tuned levers too: v prediction, an EMA (its state is resumed) and 3 noise draws
+TUNED_TRAIN = replace(TRAIN_CFG, ema_decay=0.9, noise_draws=3)
+
+
+@pytest.mark.parametrize("kind, tcfg", [("diffusion", TRAIN_CFG), ("bc_mlp", TRAIN_CFG),
+                                        ("diffusion", TUNED_TRAIN), ("bc_mlp", TUNED_TRAIN)])
+def test_killed_run_resumes_onto_the_same_curve(tmp_path, store, codec, kind, tcfg):
+    mcfg = replace(RESUME_MODEL, model=kind,
+                   prediction="v" if tcfg is TUNED_TRAIN else "epsilon")
+    full = _trainer(store, codec, tmp_path / "a", model_cfg=mcfg, train_cfg=tcfg).run()
     assert full.step == 20 and full.resumed_from == 0
     assert [r["step"] for r in full.history] == list(range(1, 21))
     assert [r["step"] for r in full.history if "val_loss" in r] == [5, 10, 15, 20]
@@ -312,27 +319,32 @@ def test_killed_run_resumes_onto_the_same_curve(tmp_path, store, codec, kind):
             return super()._train_step(step)
 
     with pytest.raises(Killed):
-        _trainer(store, codec, tmp_path / "b", KilledAt12, mcfg).run()
+        _trainer(store, codec, tmp_path / "b", KilledAt12, mcfg, tcfg).run()
     assert load_checkpoint(tmp_path / "b" / LATEST)["step"] == 10
     seen = []
-    resumed_trainer = _trainer(store, codec, tmp_path / "b", model_cfg=mcfg)
+    resumed_trainer = _trainer(store, codec, tmp_path / "b", model_cfg=mcfg, train_cfg=tcfg)
     resumed_trainer.on_metrics = seen.append
     resumed = resumed_trainer.run()
     assert resumed.resumed_from == 10 and resumed.step == 20
     assert [r["step"] for r in seen] == list(range(11, 21))
     assert _curve(resumed.history) == _curve(full.history)     # exactly
     assert resumed.best_val_loss == full.best_val_loss
-    a = load_checkpoint(tmp_path / "a" / LATEST)["model"]
-    b = load_checkpoint(tmp_path / "b" / LATEST)["model"]
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    full_a, full_b = (load_checkpoint(tmp_path / d / LATEST) for d in "ab")
+    for key in ("model", "train_model", "ema") if tcfg.ema_decay else ("model",):
+        a, b = full_a[key], full_b[key]
+        assert all(torch.equal(a[k], b[k]) for k in a), key
+    if tcfg.ema_decay:   # inference weights are the average, not the raw weights
+        assert not all(torch.equal(full_a["model"][k], full_a["train_model"][k])
+                       for k in full_a["model"] if full_a["model"][k].is_floating_point())
     best = load_checkpoint(tmp_path / "b" / BEST)
     vals = {r["step"]: r["val_loss"] for r in full.history if "val_loss" in r}
     assert best["step"] == min(vals, key=vals.get)
     # a finished run resumes to nothing, and another config refuses the checkpoint
-    again = _trainer(store, codec, tmp_path / "a", model_cfg=mcfg).run()
+    again = _trainer(store, codec, tmp_path / "a", model_cfg=mcfg, train_cfg=tcfg).run()
     assert again.step == 20 and _curve(again.history) == _curve(full.history)
     with pytest.raises(CheckpointError, match=r"model_config\.goal_dropout"):
-        _trainer(store, codec, tmp_path / "a", model_cfg=replace(mcfg, goal_dropout=0.2)).run()
+        _trainer(store, codec, tmp_path / "a", model_cfg=replace(mcfg, goal_dropout=0.2),
+                 train_cfg=tcfg).run()
 
 
 def test_training_loss_falls(tmp_path, store, codec):

@@ -18,6 +18,10 @@ from womd_curation.tfrecord import read_records
 # shards (`*.tfrecord.gz`, `*.tfrecord-...gz`) are shards too.
 SHARD_PATTERN = "*.tfrecord*"
 WOMD_SPLITS = ("training", "validation", "testing")
+HELDOUT_SPLIT = "heldout"
+"""A split scored only for the reported tables, no setting chosen on it: the demo writes one
+(synthetic scenarios from another seed); on WOMD, move some validation shards there."""
+SPLITS = WOMD_SPLITS + (HELDOUT_SPLIT,)
 
 
 @dataclass(frozen=True)
@@ -64,7 +68,8 @@ def find_shards(spec: str | os.PathLike) -> list[Path]:
 def find_split_shards(spec: str | os.PathLike, split: str | None = None) -> dict[str, list[Path]]:
     """Shards grouped by split.
 
-    A folder whose subfolders are WOMD splits (`training/`, `validation/`, `testing/`) gives
+    A folder whose subfolders are splits (WOMD's `training/`, `validation/`, `testing/`, and
+    `heldout/`) gives
     one entry per split present; anything else is one split, named by `split` or else by
     the folder (or the shard's folder) it is in. A URL: see :func:`find_url_split_shards`.
     """
@@ -73,7 +78,7 @@ def find_split_shards(spec: str | os.PathLike, split: str | None = None) -> dict
     spec = storage.local_path(spec)
     path = Path(spec)
     if path.is_dir() and split is None:
-        subsplits = {s: path / s for s in WOMD_SPLITS if (path / s).is_dir()}
+        subsplits = {s: path / s for s in SPLITS if (path / s).is_dir()}
         if subsplits:
             return {s: find_shards(p) for s, p in subsplits.items()}
     shards = find_shards(spec)
@@ -110,7 +115,7 @@ def find_url_split_shards(url: str, split: str | None = None) -> tuple[str, dict
         root = shards[0].rsplit("/", 1)[0]
         return root, {split or root.rsplit("/", 1)[-1] or "default": shards}
     if split is None:
-        subsplits = {s: [u for u in shards if u.startswith(f"{base}/{s}/")] for s in WOMD_SPLITS}
+        subsplits = {s: [u for u in shards if u.startswith(f"{base}/{s}/")] for s in SPLITS}
         subsplits = {s: v for s, v in subsplits.items() if v}
         if subsplits:
             return base, subsplits

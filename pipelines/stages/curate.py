@@ -23,7 +23,7 @@ from womd_curation import storage
 from womd_curation.curation import CurationConfig, curate_scenario
 from womd_curation.decode import DecodeTally, decode_scenario
 from womd_curation.errors import DecodeError, ShardError
-from womd_curation.sources import WOMD_SPLITS, find_split_shards, find_url_split_shards
+from womd_curation.sources import SPLITS, find_split_shards, find_url_split_shards
 from womd_curation.tfrecord import read_records
 
 STAGE = "curate"
@@ -97,7 +97,7 @@ def _corrupt(cause: str) -> dict:
 
 
 def _split_order(split: str) -> tuple[int, str]:
-    return (WOMD_SPLITS.index(split) if split in WOMD_SPLITS else len(WOMD_SPLITS), split)
+    return (SPLITS.index(split) if split in SPLITS else len(SPLITS), split)
 
 
 def plan_tasks(input_spec: str, split: str | None) -> tuple[Path | str, list[ShardTask]]:

@@ -43,7 +43,8 @@ STAGE = "evaluate"
 SCHEMA_VERSION = 1
 log = logging.getLogger("pipelines")
 METRICS = ("min_ade", "min_fde", "miss", "min_ade_3s", "min_fde_3s", "miss_3s",
-           "min_ade_5s", "min_fde_5s", "miss_5s", "min_ade_8s", "min_fde_8s", "miss_8s")
+           "min_ade_5s", "min_fde_5s", "miss_5s", "min_ade_8s", "min_fde_8s", "miss_8s",
+           "mean_ade", "sample_ade", "spread")
 
 
 @dataclass(frozen=True)
@@ -101,8 +102,9 @@ def find_model(store: ArtifactStore, latents: Manifest, variant: str, preset: st
     return hits[-1]
 
 
-def _load_arrays(ctx: RunContext, features: Manifest, split: str, limit: int
-                 ) -> tuple[dict[str, np.ndarray], pl.DataFrame]:
+def load_scored_split(ctx: RunContext, features: Manifest, split: str, limit: int
+                      ) -> tuple[dict[str, np.ndarray], pl.DataFrame]:
+    """(in-memory arrays, index rows) of the split scored, its first `limit` samples (0: all)."""
     names = samples.splits(ctx.store, features)
     if split not in names:
         raise StageError(f"{features.ref} has no {split!r} split (it has {names})")
@@ -123,7 +125,7 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     config = ctx.section(STAGE)
     if config["split"] == "testing":
         raise StageError("evaluate needs ground-truth futures; WOMD's testing split has none: "
-                         "use evaluate.split = \"validation\"")
+                         "use evaluate.split = \"validation\" (or \"heldout\")")
     latents = ctx.upstream_manifest(latents_stage.STAGE)
     features = ctx.store.resolve(f"{samples.FEATURES_STAGE}@"
                                  f"{latents.inputs[samples.FEATURES_STAGE]}")
@@ -152,7 +154,8 @@ def _predictor(run: RunSpec, loaded: dict[str, Any], config: dict[str, Any]) -> 
         return bc_predict(model, run.goal_mode)
     planner = Planner(model, codec, run.sampler, config["eta"], config["clip_sample"])
     return diffusion_predict(planner, config["k"], run.num_steps, config["seed"],
-                             run.goal_mode)
+                             run.goal_mode, config["init_noise_scale"],
+                             config["guidance_weight"])
 
 
 def _load_models(ctx: RunContext, models: dict[str, Manifest], device: torch.device
@@ -180,7 +183,7 @@ def _fanout_positions(index: pl.DataFrame, n: int) -> list[int]:
 
 def _evaluate(ctx: RunContext, out: Path, config: dict[str, Any], features: Manifest,
               plan: dict[str, list[RunSpec]], models: dict[str, Manifest]) -> dict:
-    arrays, index = _load_arrays(ctx, features, config["split"], config["max_samples"])
+    arrays, index = load_scored_split(ctx, features, config["split"], config["max_samples"])
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     loaded = _load_models(ctx, models, device)
     ks = sorted({config["k"], config["k_womd"]}, reverse=True)

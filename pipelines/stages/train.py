@@ -54,8 +54,14 @@ def resolve_config(section: dict[str, Any]) -> dict[str, Any]:
     """[train] -> the full resolved configuration (the preset expanded, overrides applied)."""
     model, train = preset(section["preset"], section["model"], section["goal"],
                           section["goal_dropout"])
-    overrides = {k: section[k] for k in ("steps", "batch_size", "checkpoint_every")
-                 if section[k] > 0}
+    overrides = {k: section[k] for k in ("steps", "batch_size", "checkpoint_every",
+                                         "noise_draws") if section[k] > 0}
+    if section["ema_decay"] >= 0:
+        overrides["ema_decay"] = section["ema_decay"]
+    if section["prediction"] != "preset":
+        model = replace(model, prediction=section["prediction"])
+    if section["latent_scale"] > 0:
+        model = replace(model, latent_scale=section["latent_scale"])
     train = TrainConfig.from_dict({**train.to_dict(), **overrides, "seed": section["seed"],
                                    "precision": section["precision"]})
     if train.val_every > train.steps:
