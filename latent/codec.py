@@ -79,6 +79,15 @@ class TrajectoryCodec:
         """``decode(encode(future))``, ``(..., 80, 2)`` metres: the rank-k approximation."""
         return self.decode(self.encode(future))
 
+    def metres_per_unit(self) -> np.ndarray:
+        """``(k,)``: the RMS displacement over the 80 steps, in metres, of a unit change of each
+        z_norm component (decode is affine, and the PCA's directions are orthogonal, so a latent
+        error e moves the trajectory by sqrt(sum_k (e_k metres_per_unit_k)^2) RMS). On WOMD-like
+        data the first component is worth tens of metres, the last centimetres."""
+        k = self.n_components
+        moved = self.decode(np.eye(k)) - self.decode(np.zeros(k))       # (k, 80, 2)
+        return np.sqrt((moved ** 2).sum(axis=-1).mean(axis=-1))
+
     # ---- storage ---------------------------------------------------------------------------
     def save(self, directory: str | os.PathLike) -> list[Path]:
         """Write the codec files (see the module docstring) into ``directory``; returns them.

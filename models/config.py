@@ -41,6 +41,11 @@ class ModelConfig:
         latent_scale: the model diffuses latent_scale * z_norm (and the sampler clips to
             +-latent_scale): z_norm's per-component min/max scaling leaves a std of ~0.2-0.45,
             so at 1 the signal is far weaker than the noise at every t (LDM's scale factor).
+        metre_weighting: p in [0, 1]: the loss weighs latent component k by
+            metres_per_unit_k ** (2 p) (normalised to mean 1; the codec's metres_per_unit).
+            0 = uniform (the paper); 1 = the squared error in metres of the decoded
+            trajectory: z_norm is whitened, so a unit of its first component is worth tens of
+            metres and of its last centimetres.
     """
 
     model: str = "diffusion"
@@ -63,8 +68,11 @@ class ModelConfig:
     bc_hidden: int = 512
     prediction: str = "epsilon"
     latent_scale: float = 1.0
+    metre_weighting: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.metre_weighting <= 1.0:
+            raise ValueError(f"metre_weighting must be in [0, 1], got {self.metre_weighting}")
         if not self.latent_scale > 0:
             raise ValueError(f"latent_scale must be > 0, got {self.latent_scale}")
         if self.prediction not in PREDICTIONS:
@@ -161,9 +169,10 @@ PRESETS = ("tuned", "paper", "demo", "demo_paper")
 
 # The method levers picked on the validation split of the demo chain (README, "The planner
 # study"); "paper" and "demo_paper" keep the paper's method: epsilon, no EMA, one draw.
-TUNED_METHOD = {"prediction": "v", "latent_scale": 1.0, "ema_decay": 0.999, "noise_draws": 4}
-PAPER_METHOD = {"prediction": "epsilon", "latent_scale": 1.0, "ema_decay": 0.0,
-                "noise_draws": 1}
+TUNED_METHOD = {"prediction": "v", "latent_scale": 1.0, "metre_weighting": 0.0,
+                "ema_decay": 0.999, "noise_draws": 4}
+PAPER_METHOD = {"prediction": "epsilon", "latent_scale": 1.0, "metre_weighting": 0.0,
+                "ema_decay": 0.0, "noise_draws": 1}
 
 
 def preset(name: str, model: str = "diffusion", goal: str = "route",
@@ -181,7 +190,8 @@ def preset(name: str, model: str = "diffusion", goal: str = "route",
         raise ValueError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
     method = PAPER_METHOD if name in ("paper", "demo_paper") else TUNED_METHOD
     base = ModelConfig(model=model, goal=goal, goal_dropout=goal_dropout,
-                       prediction=method["prediction"], latent_scale=method["latent_scale"])
+                       prediction=method["prediction"], latent_scale=method["latent_scale"],
+                       metre_weighting=method["metre_weighting"])
     train = TrainConfig(ema_decay=method["ema_decay"], noise_draws=method["noise_draws"])
     if name in ("paper", "tuned"):
         return base, train

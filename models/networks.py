@@ -44,10 +44,19 @@ def _encoder(config: ModelConfig, shapes: InputShapes,
 
 
 class LatentDiffusion(nn.Module):
-    """StateEncoder + sinusoidal time embedding + MLP denoiser + cosine schedule buffers."""
+    """StateEncoder + sinusoidal time embedding + MLP denoiser + cosine schedule buffers.
+
+    ``metres_per_unit`` (k,): the codec's metres per unit of each z_norm component; with
+    ``config.metre_weighting`` p > 0 the loss weighs component k by its (2p)-th power
+    (normalised to mean 1). A training-time buffer, not saved: the codec travels with every
+    checkpoint and the train stage rebuilds the weights from it.
+    """
+
+    loss_weights: Tensor
 
     def __init__(self, config: ModelConfig, shapes: InputShapes = InputShapes(),
-                 stats: Mapping[str, np.ndarray] | None = None) -> None:
+                 stats: Mapping[str, np.ndarray] | None = None,
+                 metres_per_unit: np.ndarray | None = None) -> None:
         super().__init__()
         self.config = config
         self.encoder = _encoder(config, shapes, stats)
@@ -56,6 +65,11 @@ class LatentDiffusion(nn.Module):
                                     config.denoiser_hidden, config.denoiser_layers)
         self.schedule = NoiseSchedule(config.num_train_timesteps, config.schedule_s,
                                       config.beta_min, config.beta_max)
+        scale = (np.ones(config.latent_dim) if metres_per_unit is None
+                 else np.asarray(metres_per_unit, np.float64))
+        w = scale ** (2 * config.metre_weighting)
+        self.register_buffer("loss_weights", torch.from_numpy(w / w.mean()).float(),
+                             persistent=False)
 
     def predict(self, z_t: Tensor, t: Tensor, scene: Tensor) -> Tensor:
         """z_t (B, 16), t (B,) int, scene (B, d_model) -> the denoiser's output (B, 16): the
@@ -97,7 +111,8 @@ class LatentDiffusion(nn.Module):
         if noise is None:
             noise = torch.randn_like(z0)
         z_t = self.schedule.add_noise(z0, noise, t)
-        return F.mse_loss(self.predict(z_t, t, scene), self.target(z0, noise, t))
+        err = (self.predict(z_t, t, scene) - self.target(z0, noise, t)) ** 2
+        return (err * self.loss_weights).mean()
 
 
 class BCMLP(nn.Module):
@@ -145,10 +160,12 @@ class BCMLP(nn.Module):
 
 def build_model(config: ModelConfig, shapes: InputShapes = InputShapes(),
                 stats: Mapping[str, np.ndarray] | None = None,
-                isotropic_bounds: tuple[float, float] = (-1.0, 1.0)) -> nn.Module:
-    """The model named by config.model, with the input statistics as buffers."""
+                isotropic_bounds: tuple[float, float] = (-1.0, 1.0),
+                metres_per_unit: np.ndarray | None = None) -> nn.Module:
+    """The model named by config.model, with the input statistics as buffers (and, for
+    diffusion, the codec's metres per latent unit for the loss weights)."""
     if config.model == "diffusion":
-        return LatentDiffusion(config, shapes, stats)
+        return LatentDiffusion(config, shapes, stats, metres_per_unit)
     return BCMLP(config, shapes, stats, isotropic_bounds)
 
 

@@ -61,7 +61,8 @@ def _parser() -> argparse.ArgumentParser:
     _add_run_options(run)
     demo = sub.add_parser("demo", help="synthetic shards -> every stage, with a summary")
     demo.add_argument("--out", default="demo_out", help="folder for shards, artifacts and figures")
-    demo.add_argument("--scenarios", type=int, default=2000, help="training scenarios (validation: a quarter)")
+    demo.add_argument("--scenarios", type=int, default=None,
+                      help="training scenarios (default: pipelines.demo.DEMO_SCENARIOS; validation and heldout: a quarter each)")
     demo.add_argument("--scale", type=float, default=1.0,
                       help="multiply the scenarios and the training steps (e.g. 4 for a longer run)")
     demo.add_argument("--steps", type=int, default=None,
@@ -244,10 +245,10 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from pipelines.demo import run_demo
+    from pipelines.demo import DEMO_SCENARIOS, run_demo
 
-    return run_demo(Path(args.out), scenarios=args.scenarios, workers=args.workers,
-                    scale=args.scale, steps=args.steps)
+    return run_demo(Path(args.out), scenarios=args.scenarios or DEMO_SCENARIOS,
+                    workers=args.workers, scale=args.scale, steps=args.steps)
 
 
 COMMANDS = {"run": cmd_run, "ls": cmd_ls, "show": cmd_show, "verify": cmd_verify,

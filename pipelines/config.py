@@ -66,6 +66,7 @@ CONSTRAINTS: dict[str, dict[str, Any]] = {
     "train.ema_decay": {"min": -1.0, "below": 1.0},
     "train.noise_draws": {"min": 0},
     "train.latent_scale": {"min": 0.0},
+    "train.metre_weighting": {"min": -1.0, "max": 1.0},
     "train.model": {"choices": ("diffusion", "bc_mlp")},
     "train.goal": {"choices": ("route", "endpoint", "none")},
     "train.goal_dropout": {"min": 0.0, "max": 1.0},

@@ -1,9 +1,11 @@
 """`pipelines demo`: synthetic shards -> every stage -> a short summary with the paper's tables.
 
-The embedded default is small enough for a laptop: 2000 training and 500 validation synthetic
-scenarios, the data stages on a 2-worker LocalCluster, then the demo configuration of the
-planner (route and endpoint diffusion models and the BC-MLP baseline, `train.preset =
-"demo"`) and every evaluation experiment. `--scale` multiplies the scenarios and the
+The embedded default is small enough for a laptop: synthetic scenarios for `training`,
+`validation` (a quarter as many, where the study chose the defaults) and `heldout` (as many
+again, from another seed: the split the tables are scored on, no setting was chosen on it),
+the data stages on a 2-worker LocalCluster, then the demo configuration of the planner
+(route and endpoint diffusion models and the BC-MLP baseline, `train.preset = "demo"`) and
+every evaluation experiment on `heldout`. `--scale` multiplies the scenarios and the
 training steps.
 """
 
@@ -20,14 +22,19 @@ from pipelines.stages import STAGES
 from pipelines.stages import train as train_stage
 from pipelines.stages.evaluate import experiment_tables
 from pipelines.stages.base import RunContext
+from models.config import DEMO_STEPS
+from womd_curation.sources import HELDOUT_SPLIT
 from womd_curation.synthetic import SyntheticConfig, generate_shards
 
 
-DEMO_STEPS = 3000
+DEMO_SCENARIOS = 2000
+SCORED_SPLIT = HELDOUT_SPLIT
 
 
 def _make_shards(root: Path, scenarios: int) -> Path:
-    splits = {"training": (scenarios, 8, 0), "validation": (max(scenarios // 4, 4), 2, 1)}
+    other = max(scenarios // 4, 4)
+    splits = {"training": (scenarios, 8, 0), "validation": (other, 2, 1),
+              HELDOUT_SPLIT: (other, 2, 2)}
     for split, (n, shards, seed) in splits.items():
         if not any((root / split).glob("*.tfrecord*")):
             generate_shards(root / split, SyntheticConfig(num_scenarios=n, num_shards=shards,
@@ -78,7 +85,9 @@ def _summary(ctx: RunContext, manifests: dict, figures: list[Path]) -> list[str]
     if "evaluate" in manifests:
         e = manifests["evaluate"]
         root = ctx.store.path("evaluate", e.fingerprint)
-        lines.append(f"evaluate  {e.counts['samples']} {e.counts['split']} samples, "
+        held = " (held out: no setting was chosen on it)" if e.counts["split"] == HELDOUT_SPLIT \
+            else ""
+        lines.append(f"evaluate  {e.counts['samples']} {e.counts['split']} samples{held}, "
                      f"{e.counts['runs']} runs; per-sample results {root / 'results.parquet'}")
         lines += ["          figures: " + ", ".join(str(root / f) for f in e.counts["figures"])]
         summary = json.loads((root / "summary.json").read_text())  # K = 6 rows: tables.md
@@ -87,13 +96,14 @@ def _summary(ctx: RunContext, manifests: dict, figures: list[Path]) -> list[str]
     return lines
 
 
-def run_demo(out: Path, scenarios: int = 2000, workers: int = 2, scale: float = 1.0,
+def run_demo(out: Path, scenarios: int = DEMO_SCENARIOS, workers: int = 2, scale: float = 1.0,
              steps: int | None = None) -> int:
     """The whole chain; `scale` multiplies the scenarios and the steps (default DEMO_STEPS)."""
     out.mkdir(parents=True, exist_ok=True)
     shards = _make_shards(out / "shards", max(8, round(scenarios * scale)))
     steps = steps or max(1, round(DEMO_STEPS * scale))
-    config = load_config(None, ["train.preset=demo", f"train.steps={steps}"])
+    config = load_config(None, ["train.preset=demo", f"train.steps={steps}",
+                                f"evaluate.split={SCORED_SPLIT}"])
     ctx = RunContext(store=ArtifactStore(out / "artifacts"), config=config,
                      execution=Execution(workers=workers), input=str(shards))
     manifests: dict = {}

@@ -27,13 +27,16 @@ PAPER = {
     "stats": {"fit_split": "training", "robust_quantile": 0.0},
     "pca": {"n_components": 16, "whiten": True, "chunk_size": 65536},
     "latents": {},
-    "train": {"preset": "paper", "model": "diffusion", "goal": "route", "goal_dropout": 0.1,
-              "steps": 0, "batch_size": 0, "checkpoint_every": 0, "seed": 0,
+    # "tuned": the paper's architecture and optimisation with the method levers chosen on
+    # validation; `train.preset = "paper"` is the paper's method exactly (test_models_*)
+    "train": {"preset": "tuned", "model": "diffusion", "goal": "route", "goal_dropout": 0.1,
+              "steps": 0, "batch_size": 0, "checkpoint_every": 0, "prediction": "preset",
+              "latent_scale": 0.0, "metre_weighting": -1.0, "ema_decay": -1.0, "noise_draws": 0, "seed": 0,
               "precision": "fp32", "complete_only": True, "device": "auto"},
     "evaluate": {"experiment": "all", "split": "validation", "train_preset": "train", "k": 20,
                  "k_womd": 6, "sampler": "ddim", "num_steps": 100,
                  "sweep_steps": [10, 20, 50, 100, 200], "eta": 0.0, "clip_sample": True,
-                 "seed": 0, "batch_scenes": 64, "max_samples": 0, "fanout_scenes": 3},
+                 "init_noise_scale": 1.0, "guidance_weight": 0.0, "seed": 0, "batch_scenes": 64, "max_samples": 0, "fanout_scenes": 3},
 }
 
 
@@ -136,7 +139,7 @@ BAD = [
      "evaluate (from --set optim.lr=1)"),
     (["train.lr=1"],
      "train.lr: unknown key; known keys: preset, model, goal, goal_dropout, steps, batch_size, "
-     "checkpoint_every, seed, precision, complete_only, device (from --set train.lr=1)"),
+     "checkpoint_every, prediction, latent_scale, metre_weighting, ema_decay, noise_draws, seed, precision, complete_only, device (from --set train.lr=1)"),
     (["curate.min_displacement_m=abc"],
      "curate.min_displacement_m: expected a float, got string 'abc' "
      "(from --set curate.min_displacement_m=abc)"),

@@ -213,3 +213,35 @@ def test_spread_metrics_values():
     pred[0, :, 40:, 0] += 5.0        # invalid steps: not in the ADEs
     m = spread_metrics(pred, gt, valid)
     np.testing.assert_allclose([m["mean_ade"][0], m["sample_ade"][0]], [0.0, 1.0], atol=1e-12)
+
+
+def test_metres_per_unit_measures_latent_errors_in_metres():
+    codec = fit_codec_arrays(smooth_trajectories(2000, seed=1, noise_m=0.02))
+    m = codec.metres_per_unit()
+    assert m.shape == (16,) and m[:2].min() > 10 * m[-2:].max()     # leading components: most
+    e = np.random.default_rng(0).normal(size=(50, 16)) * 0.1
+    z = codec.encode(smooth_trajectories(50, seed=2, noise_m=0.02))
+    moved = codec.decode(z + e) - codec.decode(z)                      # (50, 80, 2)
+    rms = np.sqrt((moved ** 2).sum(-1).mean(-1))
+    np.testing.assert_allclose(rms, np.sqrt(((e * m) ** 2).sum(-1)), rtol=1e-9)
+
+
+@pytest.mark.parametrize("p", [0.0, 0.5, 1.0])
+def test_metre_weighting_weighs_the_loss_per_component(p):
+    arrays = store_arrays(3, seed=2)
+    batch = scene_batch(arrays, slice(None), "route")
+    scale = np.geomspace(40.0, 0.04, 16)
+    torch.manual_seed(0)
+    model = LatentDiffusion(replace(TINY, metre_weighting=p), SHAPES,
+                            input_statistics(arrays, "route"), scale).eval()
+    w = scale ** (2 * p)
+    np.testing.assert_allclose(model.loss_weights.numpy(), w / w.mean(), rtol=1e-6)
+    z0 = torch.randn(3, 16, generator=torch.Generator().manual_seed(1)) * 0.3
+    t = torch.tensor([3, 250, 499])
+    noise = torch.randn(3, 16, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        loss = model.loss(batch, z0, t=t, noise=noise)
+        z_t = model.schedule.add_noise(z0, noise, t)
+        err = (model.predict(z_t, t, model.encoder(batch)) - noise) ** 2
+    want = float((err * torch.from_numpy(w / w.mean()).float()).mean())
+    assert float(loss) == pytest.approx(want, rel=1e-5)

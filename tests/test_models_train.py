@@ -91,9 +91,11 @@ def _repeat(batch: dict[str, torch.Tensor], r: int) -> dict[str, torch.Tensor]:
     return {k: v.repeat(r, *[1] * (v.dim() - 1)) for k, v in batch.items()}
 
 
-def test_diffusion_overfits_eight_samples(codec):
+@pytest.mark.parametrize("prediction", ["epsilon", "v"])
+def test_diffusion_overfits_eight_samples(codec, prediction):
     arrays = store_arrays(8, seed=0)
-    cfg = replace(TINY, dropout=0.0, denoiser_hidden=128, num_train_timesteps=100)
+    cfg = replace(TINY, dropout=0.0, denoiser_hidden=128, num_train_timesteps=100,
+                  prediction=prediction)
     torch.manual_seed(0)
     model = LatentDiffusion(cfg, SHAPES, input_statistics(arrays, "route"))
     batch = scene_batch(arrays, slice(None), "route")
@@ -111,6 +113,7 @@ def test_diffusion_overfits_eight_samples(codec):
 
     before = fixed_loss()
     steps = 400
+    ratio = 10 if prediction == "epsilon" else 4   # v's loss starts lower (its target mixes z0)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-2, weight_decay=0.0)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     tr_batch, tr_z = _repeat(batch, 4), z0.repeat(4, 1)
@@ -122,7 +125,7 @@ def test_diffusion_overfits_eight_samples(codec):
         opt.step()
         sched.step()
     after = fixed_loss()
-    assert before > 0.8 and after < before / 10, (before, after)
+    assert before > 0.5 and after < before / ratio, (before, after)
     # Each scene has one future: the planner's samples are near that scene's latent (and
     # far from the other scenes'), so the conditioning reaches the right rows.
     planner = Planner(model, TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64))
@@ -133,6 +136,13 @@ def test_diffusion_overfits_eight_samples(codec):
         others = dist[~torch.eye(8, dtype=torch.bool)].reshape(8, 7)
         assert float(own.max()) < 0.15 and bool((others.min(1).values > 2 * own).all()), (
             steps, own, others.min(1).values)
+    if prediction == "v":  # well-posed at t = T - 1: unclipped sampling is the clipped one
+        free = Planner(model, TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64),
+                       clip_sample=False)
+        for steps in (20, 100):
+            a = planner.sample_latents(batch, k=4, num_steps=steps, seed=0)
+            b = free.sample_latents(batch, k=4, num_steps=steps, seed=0)
+            assert float((a - b).abs().mean() / a.abs().mean()) < 0.05
 
 
 def test_bc_mlp_overfits_eight_samples():

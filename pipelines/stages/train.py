@@ -62,6 +62,8 @@ def resolve_config(section: dict[str, Any]) -> dict[str, Any]:
         model = replace(model, prediction=section["prediction"])
     if section["latent_scale"] > 0:
         model = replace(model, latent_scale=section["latent_scale"])
+    if section["metre_weighting"] >= 0:
+        model = replace(model, metre_weighting=section["metre_weighting"])
     train = TrainConfig.from_dict({**train.to_dict(), **overrides, "seed": section["seed"],
                                    "precision": section["precision"]})
     if train.val_every > train.steps:
@@ -189,7 +191,7 @@ def _train(ctx: RunContext, writer: ArtifactWriter, config: dict, lat: Manifest,
     torch.manual_seed(tcfg.seed)
     model = build_model(mcfg, shapes, input_statistics(_stats_arrays(train), mcfg.goal,
                                                        mcfg.num_map_polylines),
-                        (codec.isotropic.min, codec.isotropic.max))
+                        (codec.isotropic.min, codec.isotropic.max), codec.metres_per_unit())
     n_params = parameter_count(model)
     log.info("train: %s/%s, %s configuration, %d parameters, %d training samples "
              "(%d excluded: incomplete future), %d validation samples, device %s",
