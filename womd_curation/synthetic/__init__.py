@@ -1,7 +1,13 @@
 """Synthetic WOMD scenarios: TFRecord shards of `Scenario` protos, deterministic for a seed.
 
 Scenario `index` of a dataset depends only on (seed, index) (`numpy.random.default_rng([seed,
-index])`), so shards can be written in any order or in parallel and come out byte-identical.
+index])`), so shards can be written in any order or in parallel and come out byte-identical;
+and on no CPU feature: every value written is computed with `.fmath` (sin, cos, arctan2, exp,
+log, hypot from IEEE-754 basic operations) rather than numpy's CPU-dispatched ufuncs, `**` or
+BLAS products, so a seed gives the same bytes on any machine with the same numpy and protobuf
+(`tests/test_portable_bytes.py` regenerates shards with numpy's SIMD targets, glibc's FMA
+builds and OpenBLAS's kernel switched off and compares bytes).
+
 What a scenario holds (layouts: `.map`; the SDC's maneuver: `.sdc`; other agents and
 tracks: `.agents`; signals: `.signals`; the traffic simulation: `.sim`):
 

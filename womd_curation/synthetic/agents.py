@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from womd_curation.synthetic import fmath as fm
 from womd_curation.synthetic.geometry import normals
 from womd_curation.synthetic.map import LANE_BIKE, LANE_SURFACE, RoadMap
 from womd_curation.synthetic.sdc import (
@@ -132,11 +133,11 @@ def spawn_cyclists(rng: np.random.Generator, rmap: RoadMap, n: int,
 
 def _strip_frame(strip: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Points (k, 2) and unit left normals (k, 2) at arc lengths s along a polyline."""
-    cs = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(strip, axis=0).T))))
+    cs = np.concatenate(([0.0], np.cumsum(fm.hypot(*np.diff(strip, axis=0).T))))
     p = np.column_stack((np.interp(s, cs, strip[:, 0]), np.interp(s, cs, strip[:, 1])))
     nrm = normals(strip)
     nn = np.column_stack((np.interp(s, cs, nrm[:, 0]), np.interp(s, cs, nrm[:, 1])))
-    return p, nn / np.hypot(nn[:, 0], nn[:, 1])[:, None]
+    return p, nn / fm.hypot(nn[:, 0], nn[:, 1])[:, None]
 
 
 def spawn_parked(rng: np.random.Generator, rmap: RoadMap, n: int,
@@ -144,7 +145,7 @@ def spawn_parked(rng: np.random.Generator, rmap: RoadMap, n: int,
     """Parked vehicles on the parking strips (and in driveways): position, heading, dims."""
     slots = []
     for k, strip in enumerate(rmap.parking):
-        length = float(np.hypot(*np.diff(strip, axis=0).T).sum())
+        length = float(fm.hypot(*np.diff(strip, axis=0).T).sum())
         s = 10.0 + float(rng.uniform(0, 4)) + np.cumsum(rng.uniform(5.8, 7.6, int(length / 5.8) + 1))
         s = s[s < length - 4.0]
         if keep_clear is not None and keep_clear[0] == k:
@@ -158,7 +159,7 @@ def spawn_parked(rng: np.random.Generator, rmap: RoadMap, n: int,
         ln, wd, ht = vehicle_dims(rng)
         if ln > 7.0:
             ln = float(rng.uniform(4.2, 5.2))
-        tan = float(np.arctan2(-nn[0], nn[1]))
+        tan = fm.arctan2(float(-nn[0]), float(nn[1]))
         r = rng.random()
         mis = rng.normal(0, 0.03) if r < 0.85 else rng.uniform(0.12, 0.45) * rng.choice([-1.0, 1.0])
         if r > 0.97:
@@ -169,7 +170,8 @@ def spawn_parked(rng: np.random.Generator, rmap: RoadMap, n: int,
             c = poly.mean(axis=0)
             d = poly[2] - poly[1]
             ln, wd, ht = vehicle_dims(rng)
-            out.append({"pos": c + d * 0.3, "heading": float(np.arctan2(d[1], d[0]) + rng.normal(0, 0.1)),
+            out.append({"pos": c + d * 0.3,
+                        "heading": fm.arctan2(float(d[1]), float(d[0])) + rng.normal(0, 0.1),
                         "dims": (min(ln, 5.2), wd, ht)})
     return out
 
@@ -179,7 +181,7 @@ def pedestrians(rng: np.random.Generator, rmap: RoadMap, n: int, crossable: list
     """Pedestrians on sidewalks (walking or standing) and crossing crosswalks: their paths,
     arc-length profiles S (n, 91), whether they walk (n,), and the arc length where they are
     no longer seen (n,)."""
-    sw_len = [float(np.hypot(*np.diff(p, axis=0).T).sum()) for p in rmap.sidewalks]
+    sw_len = [float(fm.hypot(*np.diff(p, axis=0).T).sum()) for p in rmap.sidewalks]
     paths, s0, speed, t0, ends = [], np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
     for i in range(n):
         r = rng.random()
@@ -187,7 +189,7 @@ def pedestrians(rng: np.random.Generator, rmap: RoadMap, n: int, crossable: list
             p = rmap.crosswalk_paths[crossable[int(rng.integers(len(crossable)))]]
             path = p if rng.random() < 0.5 else p[::-1]
             s0[i], t0[i], speed[i] = rng.uniform(0.0, 1.5), rng.uniform(0.0, 6.0), rng.uniform(1.1, 1.6)
-            ends[i] = float(np.hypot(*(p[1] - p[0]))) + 8.0
+            ends[i] = fm.hypot(*(p[1] - p[0]).tolist()) + 8.0
         else:
             k = int(rng.integers(len(rmap.sidewalks)))
             sw = rmap.sidewalks[k]
@@ -197,7 +199,7 @@ def pedestrians(rng: np.random.Generator, rmap: RoadMap, n: int, crossable: list
             ends[i] = sw_len[k] + 8.0
         paths.append(path)
     period, phase = rng.uniform(2.0, 6.0, (n, 1)), rng.uniform(0, 2 * np.pi, (n, 1))
-    v = speed[:, None] * (1 + 0.08 * np.sin(2 * np.pi * TIMES / period + phase)) * (TIMES >= t0[:, None])
+    v = speed[:, None] * (1 + 0.08 * fm.sin(2 * np.pi * TIMES / period + phase)) * (TIMES >= t0[:, None])
     S = s0[:, None] + np.concatenate((np.zeros((n, 1)), np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * DT, axis=1)),
                                      axis=1)
     return paths, S, speed > 0, ends
@@ -367,7 +369,8 @@ def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static
     x[1:] += noise[0] * pos_sigma
     y[1:] += noise[1] * pos_sigma
     hd[1:] += noise[2] * np.where(is_ped, 0.08, 0.008)[1:, None]
-    vx, vy = spd * np.cos(hd), spd * np.sin(hd)
+    sin_hd, cos_hd = fm.sincos(hd)
+    vx, vy = spd * cos_hd, spd * sin_hd
     vel_sigma = np.where(spd[1:] > 0.2, 0.06, 0.01)
     vx[1:] += noise[3] * vel_sigma
     vy[1:] += noise[4] * vel_sigma
@@ -381,7 +384,7 @@ def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static
 
     # tracks_to_predict: mostly moving vehicles valid now and for most of the future
     fut = valid[:, CURRENT_INDEX + 1:].mean(axis=1)
-    disp = np.hypot(x[:, -1] - x[:, 0], y[:, -1] - y[:, 0])
+    disp = fm.hypot(x[:, -1] - x[:, 0], y[:, -1] - y[:, 0])
     ok = valid[:, CURRENT_INDEX] & (fut >= 0.6) & (otype != OTHER)
     ok[0] = False
     moving = np.flatnonzero(ok & (disp > 2.0) & (otype == VEHICLE))

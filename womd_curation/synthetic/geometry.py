@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from womd_curation.synthetic import fmath as fm
+
 LANE_SPACING = 0.5  # metres between polyline points (WOMD: ~0.49 m)
 
 
@@ -41,20 +43,22 @@ def offset(pts: np.ndarray, d: float | np.ndarray, nrm: np.ndarray | None = None
     return pts + nrm * np.asarray(d, dtype=float).reshape(-1, 1)
 
 
-_HERMITE_U = np.linspace(0.0, 1.0, 48)[:, None]
-_HERMITE_B = np.hstack((2 * _HERMITE_U**3 - 3 * _HERMITE_U**2 + 1, _HERMITE_U**3 - 2 * _HERMITE_U**2 + _HERMITE_U,
-                        -2 * _HERMITE_U**3 + 3 * _HERMITE_U**2, _HERMITE_U**3 - _HERMITE_U**2))
+_U = np.linspace(0.0, 1.0, 48)[:, None]
+_U2 = _U * _U
+_U3 = _U2 * _U  # not `_U**3`: numpy's pow differs between CPUs
+_HERMITE_B = (2 * _U3 - 3 * _U2 + 1, _U3 - 2 * _U2 + _U, -2 * _U3 + 3 * _U2, _U3 - _U2)  # (48, 1) each
 
 
 def hermite(p0: np.ndarray, t0: np.ndarray, p1: np.ndarray, t1: np.ndarray,
             scale: float = 1.0) -> np.ndarray:
     """Cubic Hermite curve from p0 (unit tangent t0) to p1 (unit tangent t1), (48, 2)."""
-    m = scale * float(np.hypot(*(p1 - p0)))
-    return _HERMITE_B @ np.array([p0, m * t0, p1, m * t1])
+    m = scale * fm.hypot(*(p1 - p0).tolist())
+    b0, b1, b2, b3 = _HERMITE_B  # the basis weights summed in a fixed order, not a BLAS product
+    return ((b0 * p0 + b1 * (m * t0)) + b2 * p1) + b3 * (m * t1)
 
 
 def unit(angle: float) -> np.ndarray:
-    return np.array([np.cos(angle), np.sin(angle)])
+    return fm.unit(angle)
 
 
 def rect(c0: np.ndarray, c1: np.ndarray, nrm: np.ndarray, left: float, right: float) -> np.ndarray:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from womd_curation.synthetic import fmath as fm
 from womd_curation.synthetic.geometry import hermite, normals, offset, rect, resample, unit
 
 # RoadLine / RoadEdge / LaneCenter type codes of the WOMD schema.
@@ -133,7 +134,7 @@ class _Builder:
         lane = Lane(idx=len(self.lanes), pts=pts if uniform else resample(pts),
                     speed_mph=kw.pop("speed", self.speed), **kw)
         d = lane.pts[1] - lane.pts[0]
-        lane.length = float(np.hypot(d[0], d[1])) * (len(lane.pts) - 1)  # equal steps
+        lane.length = fm.hypot(float(d[0]), float(d[1])) * (len(lane.pts) - 1)  # equal steps
         self.lanes.append(lane)
         return lane.idx
 
@@ -190,7 +191,7 @@ class _Builder:
             for _ in range(driveways):  # driveways: polygons across the curb
                 k = int(rng.integers(10, max(11, len(ref) - 10)))
                 c, t = ref[k], ref[min(k + 1, len(ref) - 1)] - ref[max(k - 1, 0)]
-                t = t / np.hypot(*t)
+                t = t / fm.hypot(*t.tolist())
                 half = rng.uniform(2.0, 4.0)
                 base = c + side * nrm[k] * curb
                 self.driveways.append(np.array([
@@ -249,8 +250,8 @@ def single_road(rng: np.random.Generator, layout: str, length: float, small: boo
         s1 = np.linspace(-l1, 0.0, max(2, int(l1 / 0.5)))
         th = np.linspace(0.0, sweep, max(3, int(arc_len / 0.5)))[1:]
         cx, cy = 0.0, np.sign(sweep) * radius
-        arc = np.column_stack((cx + radius * np.sin(np.abs(th)),
-                               cy - np.sign(sweep) * radius * np.cos(th)))
+        arc = np.column_stack((cx + radius * fm.sin(np.abs(th)),
+                               cy - np.sign(sweep) * radius * fm.cos(th)))
         end, d = arc[-1], unit(float(sweep))
         s2 = end + np.linspace(0.5, l2, max(2, int(l2 / 0.5)))[:, None] * d
         ref = np.vstack((np.column_stack((s1, np.zeros_like(s1))), arc, s2))
@@ -278,8 +279,8 @@ def single_road(rng: np.random.Generator, layout: str, length: float, small: boo
 
 
 def _turn_of(dir_in: np.ndarray, dir_out: np.ndarray) -> str | None:
-    ang = np.arctan2(dir_in[0] * dir_out[1] - dir_in[1] * dir_out[0],
-                     dir_in[0] * dir_out[0] + dir_in[1] * dir_out[1])
+    ang = fm.arctan2(float(dir_in[0] * dir_out[1] - dir_in[1] * dir_out[0]),
+                     float(dir_in[0] * dir_out[0] + dir_in[1] * dir_out[1]))
     if abs(ang) < np.deg2rad(35):
         return "straight"
     if np.deg2rad(35) <= ang <= np.deg2rad(150):

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from womd_curation.proto import scenario_pb2 as pb
+from womd_curation.synthetic import fmath as fm
 from womd_curation.synthetic.agents import Tracks, make_agents
 from womd_curation.synthetic.config import (PRESETS, ScenarioTruth, SyntheticConfig, locate,
                                             scenario_id, shard_name)
@@ -39,11 +40,11 @@ class World:
 
     def ground(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Ground elevation at local coordinates."""
-        return self.z0 + self.gx * x + self.gy * y + 0.4 * np.sin(x / 47.0) * np.cos(y / 61.0)
+        return self.z0 + self.gx * x + self.gy * y + 0.4 * fm.sin(x / 47.0) * fm.cos(y / 61.0)
 
     def xyz(self, pts: np.ndarray) -> np.ndarray:
         """Local (n, 2) -> world (n, 3) on the ground."""
-        c, s = np.cos(self.theta), np.sin(self.theta)
+        s, c = fm.sincos(self.theta)
         x, y = pts[:, 0], pts[:, 1]
         return np.column_stack((c * x - s * y + self.ox, s * x + c * y + self.oy, self.ground(x, y)))
 
@@ -179,7 +180,7 @@ def encode_scenario(rng: np.random.Generator, sid: str, tracks: Tracks, world: W
     where = np.empty(n, dtype=np.int64)
     where[order] = np.arange(n)
     o = np.array(order)
-    c, s = np.cos(world.theta), np.sin(world.theta)
+    s, c = fm.sincos(world.theta)
     lx, ly = tracks.x[o], tracks.y[o]
     cols = {
         "cx": (c * lx - s * ly + world.ox).astype(np.float32).astype(np.float64),
@@ -230,7 +231,7 @@ def generate_scenario(config: SyntheticConfig, index: int) -> tuple[pb.Scenario,
     n_signal = sum(ln.kind == "junction" for ln in rmap.lanes) if rmap.control == "signal" else 0
     if preset.record_bytes is None:
         lo, hi = preset.tracks
-        n_tracks = int(np.clip(round(np.exp(rng.uniform(np.log(lo), np.log(hi)))), lo, hi))
+        n_tracks = int(np.clip(round(fm.exp(float(rng.uniform(fm.log(lo), fm.log(hi))))), lo, hi))
     else:
         budget = float(rng.uniform(*preset.record_bytes)) - len(m.data) - n_signal * 44 * NUM_STEPS - 1000
         n_tracks = int(np.clip(round(budget / 4300.0), *preset.tracks))
@@ -253,8 +254,8 @@ def generate_scenario(config: SyntheticConfig, index: int) -> tuple[pb.Scenario,
         queue_ahead=t["queue_ahead"], lane_change_to=t.get("lane_change_to", ""),
         has_traffic_lights=t["has_traffic_lights"], num_tracks=len(tracks.object_type),
         num_map_features=m.num_features,
-        sdc_speed_at_current=float(np.hypot(tracks.vx[0, CURRENT_INDEX], tracks.vy[0, CURRENT_INDEX]))
+        sdc_speed_at_current=fm.hypot(float(tracks.vx[0, CURRENT_INDEX]), float(tracks.vy[0, CURRENT_INDEX]))
         if v0[CURRENT_INDEX] else float("nan"),
-        sdc_displacement_m=float(np.hypot(*(xy[-1] - xy[0]))) if len(xy) else float("nan"))
+        sdc_displacement_m=fm.hypot(*(xy[-1] - xy[0]).tolist()) if len(xy) else float("nan"))
     return scenario, truth
 

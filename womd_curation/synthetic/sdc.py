@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from womd_curation.synthetic import fmath as fm
 from womd_curation.synthetic.geometry import resample
 from womd_curation.synthetic.map import LANE_SURFACE, Lane, RoadMap
 from womd_curation.synthetic.sim import Mover
@@ -71,7 +72,7 @@ class FastRng:
 
     def exponential(self, scale=1.0, size=None):
         if size is None:
-            return -scale * float(np.log1p(-self._next_u()))
+            return -scale * fm.log1p(-self._next_u())
         return self.gen.exponential(scale, size)
 
     def choice(self, a, size=None, p=None):
@@ -265,12 +266,12 @@ def _plan_road(rng: np.random.Generator, rmap: RoadMap, maneuver: str) -> SdcPla
         start = s0 + v0 * float(rng.uniform(1.5, 4.5))
         dur = v0 * float(rng.uniform(3.5, 6.0))
         ra, rb = lane.raw, lanes[b].raw
-        sa = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(ra, axis=0).T))))
+        sa = np.concatenate(([0.0], np.cumsum(fm.hypot(*np.diff(ra, axis=0).T))))
         end = sa[-1] - 5.0  # the change completes on the road, whatever its length
         dur = min(dur, max(end - s0 - 5.0, 10.0))
         start = max(min(start, end - dur), s0 + 2.0)
         u = np.clip((sa - start) / dur, 0.0, 1.0)
-        w = u**3 * (10 - 15 * u + 6 * u**2)  # quintic smoothstep
+        w = (u * u * u) * (10 - 15 * u + 6 * (u * u))  # quintic smoothstep (no `**`: pow differs by CPU)
         m.path = resample(ra * (1 - w)[:, None] + rb * w[:, None])
         truth["lane_change_to"] = "left" if b == lane.left else "right"
         reserved[b] = [(s0 - 40.0, lanes[b].length)]

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from womd_curation.synthetic import fmath as fm
 from womd_curation.synthetic.map import Lane, RoadMap
 from womd_curation.synthetic.signals import CAUTION, GO, STOP
 
@@ -71,7 +72,7 @@ def prepare(m: Mover, rmap: RoadMap) -> np.ndarray:
     lanes = rmap.lanes
     if m.path is not None:
         pts = m.path
-        m.map_len = float(np.hypot(*np.diff(pts, axis=0).T).sum())
+        m.map_len = float(fm.hypot(*np.diff(pts, axis=0).T).sum())
         return pts
     pts = _route_points(lanes, m.route)
     acc = 0.0
@@ -131,7 +132,7 @@ def _grid_paths(raw: list[np.ndarray], start: np.ndarray, span: float
     dx[:, 1:-1], dy[:, 1:-1] = px[:, 2:] - px[:, :-2], py[:, 2:] - py[:, :-2]
     dx[:, 0], dy[:, 0] = px[:, 1] - px[:, 0], py[:, 1] - py[:, 0]
     dx[:, -1], dy[:, -1] = px[:, -1] - px[:, -2], py[:, -1] - py[:, -2]
-    hd = np.arctan2(dy, dx)
+    hd = fm.arctan2(dy, dx)
     jumps = np.diff(hd, axis=1)
     hd[:, 1:] -= 2 * np.pi * np.cumsum(np.round(jumps / (2 * np.pi)), axis=1)
     return px, py, hd
@@ -146,7 +147,7 @@ def _envelope(hd: np.ndarray, v_target: np.ndarray, a_lat: np.ndarray, b_curve: 
     v_lim = np.sqrt(a_lat[:, None] / np.maximum(kappa, 1e-4))
     v_lim = np.minimum(v_lim, np.maximum(v_target, 0.0)[:, None])
     grid2b = 2.0 * b_curve * (np.arange(hd.shape[1]) * DS)
-    q = v_lim**2 + grid2b
+    q = v_lim * v_lim + grid2b
     rmin = np.minimum.accumulate(q[:, ::-1], axis=1)[:, ::-1]
     return np.sqrt(np.maximum(rmin - grid2b, 0.0))
 
