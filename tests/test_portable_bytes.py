@@ -167,8 +167,9 @@ def test_shards_are_byte_identical_with_the_cpu_features_disabled(here, tmp_path
 
 
 def test_the_emulation_changes_numpys_own_functions():
-    """The check above means something: on an AVX-512 CPU, numpy's own exp / log / arctan2 give
-    other bits with the AVX-512 targets off (numpy ignores names it does not know)."""
+    """The check above means something: on an AVX-512 CPU, numpy's own functions (exp, log,
+    log1p, arctan2 with numpy 2.4) give other bits with the AVX-512 targets off (numpy ignores
+    names it does not know, so a renamed target would silently emulate nothing)."""
     have = optional_simd_features()
     if not any(_avx512(f) for f in have):
         pytest.skip(f"numpy's float64 kernels of this CPU ({have}) may equal the baseline ones")
@@ -177,8 +178,8 @@ def test_the_emulation_changes_numpys_own_functions():
     out = subprocess.run([sys.executable, "-c", code], env=env, cwd=REPO, capture_output=True,
                          text=True, timeout=120, check=True)
     theirs, mine = json.loads(out.stdout), math_digests(False)
-    assert any(theirs[k] != mine[k] for k in ("exp", "log", "arctan2")), \
-        "disabling the AVX-512 targets changed none of numpy's exp / log / arctan2 results"
+    assert any(theirs[k] != mine[k] for k in mine), \
+        "disabling the AVX-512 targets changed none of numpy's results: the emulation emulates nothing"
 
 
 def test_the_datasets_cover_every_layout_and_maneuver(here):
