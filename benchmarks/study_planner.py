@@ -44,13 +44,12 @@ MODELS: dict[str, dict[str, object]] = {
     "+draws4": {"preset": "demo_paper", "noise_draws": 4},
     "+scale3": {"preset": "demo_paper", "latent_scale": 3.0},
     "+metres": {"preset": "demo_paper", "metre_weighting": 1.0},
-    "+metres0.5": {"preset": "demo_paper", "metre_weighting": 0.5},
     "demo": {"preset": "demo"},
-    "demo +scale3": {"preset": "demo", "latent_scale": 3.0},
-    "demo +metres": {"preset": "demo", "metre_weighting": 1.0},
-    "demo +metres0.5": {"preset": "demo", "metre_weighting": 0.5},
+    "demo scale1": {"preset": "demo", "latent_scale": 1.0},
+    "demo scale5": {"preset": "demo", "latent_scale": 5.0},
     "demo -ema": {"preset": "demo", "ema_decay": 0.0},
-    "demo x0": {"preset": "demo", "prediction": "x0"},
+    "demo -draws": {"preset": "demo", "noise_draws": 1},
+    "demo x0": {"preset": "demo", "prediction": "x0", "latent_scale": 1.0},
     "demo 2x steps": {"preset": "demo", "steps_factor": 2},
     "bc_mlp demo_paper": {"preset": "demo_paper", "model": "bc_mlp"},
     "bc_mlp demo": {"preset": "demo", "model": "bc_mlp"},
@@ -62,6 +61,10 @@ SAMPLERS: dict[str, dict[str, object]] = {
     "N=200": {"num_steps": 200}, "N=100 unclipped": {"clip_sample": False},
     "noise x0.8": {"noise_scale": 0.8}, "noise x0.6": {"noise_scale": 0.6},
     "guidance 0.5": {"guidance": 0.5}, "guidance 1": {"guidance": 1.0},
+    "noise x0.5": {"noise_scale": 0.5}, "noise x0.4": {"noise_scale": 0.4},
+    "noise x0.6 N=20": {"noise_scale": 0.6, "num_steps": 20},
+    "noise x0.6 N=50": {"noise_scale": 0.6, "num_steps": 50},
+    "noise x0.6 N=200": {"noise_scale": 0.6, "num_steps": 200},
 }
 SPLITS = ("validation", "heldout")
 COLUMNS = ("min_ade", "min_fde", "miss", "mean_ade", "spread", "sample_ade")
@@ -114,6 +117,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000, help="training steps of a 1x row")
     ap.add_argument("--only", nargs="*", help="model rows to run (default: all)")
     ap.add_argument("--sampler-model", default="demo", help="model row of the sampler rows")
+    ap.add_argument("--samplers", nargs="*", help="sampler rows to run (default: all)")
     ap.add_argument("--samples", type=int, default=0, help="first N samples per split (0: all)")
     ap.add_argument("--k", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
@@ -136,7 +140,8 @@ def main() -> None:
         model_rows.append(row)
         print(_table("models (K = 20, DDIM N = 100)", model_rows[-1:]), flush=True)
         if name == args.sampler_model:
-            for sname, options in SAMPLERS.items():
+            for sname in args.samplers or list(SAMPLERS):
+                options = SAMPLERS[sname]
                 t0 = time.perf_counter()
                 srow = {"name": f"{name}: {sname}", "train": manifest.ref, "train_s": 0.0}
                 for s in SPLITS:

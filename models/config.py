@@ -169,7 +169,7 @@ PRESETS = ("tuned", "paper", "demo", "demo_paper")
 
 # The method levers picked on the validation split of the demo chain (README, "The planner
 # study"); "paper" and "demo_paper" keep the paper's method: epsilon, no EMA, one draw.
-TUNED_METHOD = {"prediction": "v", "latent_scale": 1.0, "metre_weighting": 0.0,
+TUNED_METHOD = {"prediction": "v", "latent_scale": 3.0, "metre_weighting": 0.0,
                 "ema_decay": 0.999, "noise_draws": 4}
 PAPER_METHOD = {"prediction": "epsilon", "latent_scale": 1.0, "metre_weighting": 0.0,
                 "ema_decay": 0.0, "noise_draws": 1}
@@ -189,9 +189,9 @@ def preset(name: str, model: str = "diffusion", goal: str = "route",
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
     method = PAPER_METHOD if name in ("paper", "demo_paper") else TUNED_METHOD
+    diffusion_only = ("prediction", "latent_scale", "metre_weighting")
     base = ModelConfig(model=model, goal=goal, goal_dropout=goal_dropout,
-                       prediction=method["prediction"], latent_scale=method["latent_scale"],
-                       metre_weighting=method["metre_weighting"])
+                       **({k: method[k] for k in diffusion_only} if model == "diffusion" else {}))
     train = TrainConfig(ema_decay=method["ema_decay"], noise_draws=method["noise_draws"])
     if name in ("paper", "tuned"):
         return base, train

@@ -1,7 +1,7 @@
 """`pipelines demo`: synthetic shards -> every stage -> a short summary with the paper's tables.
 
 The embedded default is small enough for a laptop: synthetic scenarios for `training`,
-`validation` (a quarter as many, where the study chose the defaults) and `heldout` (as many
+`validation` (an eighth as many, where the study chose the defaults) and `heldout` (as many
 again, from another seed: the split the tables are scored on, no setting was chosen on it),
 the data stages on a 2-worker LocalCluster, then the demo configuration of the planner
 (route and endpoint diffusion models and the BC-MLP baseline, `train.preset = "demo"`) and
@@ -27,12 +27,12 @@ from womd_curation.sources import HELDOUT_SPLIT
 from womd_curation.synthetic import SyntheticConfig, generate_shards
 
 
-DEMO_SCENARIOS = 2000
+DEMO_SCENARIOS = 8000
 SCORED_SPLIT = HELDOUT_SPLIT
 
 
 def _make_shards(root: Path, scenarios: int) -> Path:
-    other = max(scenarios // 4, 4)
+    other = max(scenarios // 8, 4)
     splits = {"training": (scenarios, 8, 0), "validation": (other, 2, 1),
               HELDOUT_SPLIT: (other, 2, 2)}
     for split, (n, shards, seed) in splits.items():

@@ -197,6 +197,8 @@ def test_presets_keep_the_paper_method_and_name_the_tuned_one():
     assert (demo_m.prediction, demo_t.ema_decay, demo_t.noise_draws) == (
         tuned_m.prediction, tuned_t.ema_decay, tuned_t.noise_draws)
     assert replace(demo_m, prediction="epsilon", latent_scale=1.0) == demo_paper_m
+    bc_m, bc_t = preset("demo", model="bc_mlp")        # the diffusion-only levers stay off
+    assert (bc_m.prediction, bc_m.latent_scale, bc_t.ema_decay) == ("epsilon", 1.0, 0.999)
 
 
 def test_spread_metrics_values():
