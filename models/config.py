@@ -169,7 +169,7 @@ PRESETS = ("tuned", "paper", "demo", "demo_paper")
 
 # The method levers picked on the validation split of the demo chain (README, "The planner
 # study"); "paper" and "demo_paper" keep the paper's method: epsilon, no EMA, one draw.
-TUNED_METHOD = {"prediction": "v", "latent_scale": 3.0, "metre_weighting": 0.0,
+TUNED_METHOD = {"prediction": "v", "latent_scale": 5.0, "metre_weighting": 0.0,
                 "ema_decay": 0.999, "noise_draws": 4}
 PAPER_METHOD = {"prediction": "epsilon", "latent_scale": 1.0, "metre_weighting": 0.0,
                 "ema_decay": 0.0, "noise_draws": 1}

@@ -27,7 +27,7 @@ from womd_curation.sources import HELDOUT_SPLIT
 from womd_curation.synthetic import SyntheticConfig, generate_shards
 
 
-DEMO_SCENARIOS = 8000
+DEMO_SCENARIOS = 4000
 SCORED_SPLIT = HELDOUT_SPLIT
 
 

@@ -31,12 +31,13 @@ PAPER = {
     # validation; `train.preset = "paper"` is the paper's method exactly (test_models_*)
     "train": {"preset": "tuned", "model": "diffusion", "goal": "route", "goal_dropout": 0.1,
               "steps": 0, "batch_size": 0, "checkpoint_every": 0, "prediction": "preset",
-              "latent_scale": 0.0, "metre_weighting": -1.0, "ema_decay": -1.0, "noise_draws": 0, "seed": 0,
-              "precision": "fp32", "complete_only": True, "device": "auto"},
+              "latent_scale": 0.0, "metre_weighting": -1.0, "ema_decay": -1.0, "noise_draws": 0,
+              "seed": 0, "precision": "fp32", "complete_only": True, "device": "auto"},
     "evaluate": {"experiment": "all", "split": "validation", "train_preset": "train", "k": 20,
                  "k_womd": 6, "sampler": "ddim", "num_steps": 100,
                  "sweep_steps": [10, 20, 50, 100, 200], "eta": 0.0, "clip_sample": True,
-                 "init_noise_scale": 1.0, "guidance_weight": 0.0, "seed": 0, "batch_scenes": 64, "max_samples": 0, "fanout_scenes": 3},
+                 "init_noise_scale": 0.8, "guidance_weight": 0.0, "seed": 0,
+                 "batch_scenes": 64, "max_samples": 0, "fanout_scenes": 3},
 }
 
 
