@@ -42,7 +42,7 @@ MODELS: dict[str, dict[str, object]] = {
     "+v": {"preset": "demo_paper", "prediction": "v"},
     "+ema": {"preset": "demo_paper", "ema_decay": 0.999},
     "+draws4": {"preset": "demo_paper", "noise_draws": 4},
-    "+scale3": {"preset": "demo_paper", "latent_scale": 3.0},
+    "+scale5": {"preset": "demo_paper", "latent_scale": 5.0},
     "+metres": {"preset": "demo_paper", "metre_weighting": 1.0},
     "demo": {"preset": "demo"},
     "demo scale1": {"preset": "demo", "latent_scale": 1.0},

@@ -256,9 +256,10 @@ def experiment_tables(experiments: dict[str, list[str]], runs: dict[str, dict],
                       ks: list[int]) -> str:
     """Markdown tables of summary.json: experiments {name: [run key]}, runs {"key|K": row}."""
     cols = ("method", "goal", "sampler", "num_steps", "k", "min_ade", "min_fde", "miss",
-            "min_fde_3s", "min_fde_5s", "min_fde_8s", "miss_8s", "ms_per_scene")
+            "min_fde_3s", "min_fde_5s", "min_fde_8s", "miss_8s", "mean_ade", "spread",
+            "ms_per_scene")
     heads = ("method", "goal", "sampler", "N", "K", "minADE", "minFDE", "MR@2m",
-             "minFDE@3s", "@5s", "@8s", "WOMD MR@8s", "ms/scene")
+             "minFDE@3s", "@5s", "@8s", "WOMD MR@8s", "mean ADE", "spread", "ms/scene")
     parts = []
     for name, keys in experiments.items():
         lines = [f"## {name}", "", "| " + " | ".join(heads) + " |",
@@ -266,8 +267,8 @@ def experiment_tables(experiments: dict[str, list[str]], runs: dict[str, dict],
         for k in ks:
             for key in keys:
                 row = runs[f"{key}|{k}"]
-                lines.append("| " + " | ".join(
-                    _fmt(row[c], 1 if c == "ms_per_scene" else 3) for c in cols) + " |")
+                lines.append("| " + " | ".join(  # runs of older artifacts lack new columns
+                    _fmt(row.get(c), 1 if c == "ms_per_scene" else 3) for c in cols) + " |")
         parts.append("\n".join(lines))
     return "\n\n".join(parts)
 
