@@ -59,8 +59,9 @@ def main() -> None:
         for clip in (True, False):
             for n in args.steps:
                 planner = Planner(model, codec)
-                planner.sampler = DDIMSampler(ab, DDIMConfig(clip_sample=clip,
-                                                             timestep_spacing=spacing))
+                planner.sampler = DDIMSampler(ab, DDIMConfig(
+                    clip_sample=clip, timestep_spacing=spacing,
+                    prediction=model.config.prediction, clip_range=model.config.latent_scale))
                 metrics, _, _ = evaluate(diffusion_predict(planner, 20, n, 0), arrays, "route",
                                          polylines, [20], 64)
                 first = int(planner.sampler.timesteps[0])
