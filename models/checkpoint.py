@@ -6,12 +6,13 @@ A checkpoint holds:
     format             FORMAT
     model_config       ModelConfig.to_dict()        train_config   TrainConfig.to_dict()
     shapes             InputShapes fields           preset         the preset's name
-    model              the model's state_dict (its input statistics and schedule included)
+    model              the inference weights' state_dict (the EMA's when training kept one;
+                       the input statistics and schedule included)
     codec              TorchTrajectoryCodec state_dict (float64): metres <-> z_norm
     lineage            {"features": fp, "latents": fp, "pca": fp}: the artifacts trained on
     step               optimiser steps done
     and, in a full (resumable) checkpoint: optimizer, scheduler, rng, history, best_val_loss,
-    running_loss
+    running_loss, and with an EMA train_model (the raw weights) and ema (AveragedModel's state)
 """
 
 from __future__ import annotations
