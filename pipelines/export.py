@@ -3,8 +3,8 @@ challenge submission (``MotionChallengeSubmission``, binary protobuf).
 
 The evaluate artifact stores metrics, not trajectories, so the samples are drawn again from
 the models it evaluated (its lineage: ``train.<variant>`` inputs), with its configuration
-(sampler, N, eta, clipping, K, seed, scenes per batch): batch b's noise is seeded with
-seed + its first row, exactly as in evaluate, so on the same device and torch build the
+(sampler, N, eta, clipping, initial-noise scale, guidance, K, seed, scenes per batch): batch
+b's noise is seeded with seed + its first row, exactly as in evaluate, so on the same device and torch build the
 trajectories are the ones evaluate scored. The command checks that: the K = 6 minADE of the
 re-drawn samples against evaluate's `results.parquet` (it says so, and warns when they
 differ). Nothing is written to the artifact store, so no fingerprint changes.
@@ -99,7 +99,10 @@ def _predictor(store: ArtifactStore, evaluate: Manifest, variant: str, device: t
     num_steps = (config["num_steps"] if config["sampler"] == "ddim"
                  else mcfg["num_train_timesteps"])
     planner = Planner(model, codec, config["sampler"], config["eta"], config["clip_sample"])
-    return (diffusion_predict(planner, config["k"], num_steps, config["seed"], "use"),
+    # .get: evaluate artifacts written before these options sampled with 1.0 and 0.0
+    return (diffusion_predict(planner, config["k"], num_steps, config["seed"], "use",
+                              config.get("init_noise_scale", 1.0),
+                              config.get("guidance_weight", 0.0)),
             mcfg["goal"], mcfg["num_map_polylines"], config["k_womd"])
 
 
