@@ -4,8 +4,8 @@ challenge submission (``MotionChallengeSubmission``, binary protobuf).
 The evaluate artifact stores metrics, not trajectories, so the samples are drawn again from
 the models it evaluated (its lineage: ``train.<variant>`` inputs), with its configuration
 (sampler, N, eta, clipping, initial-noise scale, guidance, K, seed, scenes per batch): batch
-b's noise is seeded with seed + its first row, exactly as in evaluate, so on the same device and torch build the
-trajectories are the ones evaluate scored. The command checks that: the K = 6 minADE of the
+b's noise is seeded with seed + its first row, exactly as in evaluate, so on the same device
+and torch build the trajectories are the ones evaluate scored. The command checks that: the K = 6 minADE of the
 re-drawn samples against evaluate's `results.parquet` (it says so, and warns when they
 differ). Nothing is written to the artifact store, so no fingerprint changes.
 
