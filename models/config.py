@@ -39,8 +39,9 @@ class ModelConfig:
             (v = sqrt(alpha_bar) eps - sqrt(1 - alpha_bar) z0, Salimans & Ho 2022: z0 stays
             finite at t = T - 1, where alpha_bar ~ 1e-8) or "x0" (z0 itself).
         latent_scale: the model diffuses latent_scale * z_norm (and the sampler clips to
-            +-latent_scale): z_norm's per-component min/max scaling leaves a std of ~0.2-0.45,
-            so at 1 the signal is far weaker than the noise at every t (LDM's scale factor).
+            +-latent_scale; LDM's scale factor): z_norm's per-component min/max scaling
+            leaves a std of ~0.15-0.46, so at 1 the signal-to-noise ratio of every t is 5-45x
+            below the schedule's design (unit-variance data).
         metre_weighting: p in [0, 1]: the loss weighs latent component k by
             metres_per_unit_k ** (2 p) (normalised to mean 1; the codec's metres_per_unit).
             0 = uniform (the paper); 1 = the squared error in metres of the decoded
