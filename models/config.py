@@ -1,4 +1,5 @@
-"""Model and training configurations: the paper's (the default) and a named demo preset.
+"""Model and training configurations: the dataclass defaults are the paper's; the named presets
+("tuned", the pipeline's default, "paper", "demo", "demo_paper") are built by :func:`preset`.
 
 Everything is a frozen dataclass of plain values, so a configuration round-trips through
 JSON (``to_dict`` / ``from_dict``), travels inside every checkpoint and enters the train
