@@ -23,7 +23,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from models.checkpoint import load_checkpoint, restore_model
 from models.evaluation import bc_predict, diffusion_predict, evaluate
@@ -73,7 +72,8 @@ COLUMNS = ("min_ade", "min_fde", "miss", "mean_ade", "spread", "sample_ade")
 
 
 def train_model(ctx: RunContext, overrides: dict[str, object], steps: int):
-    """(train manifest, wall seconds of its training) for the [train] overrides."""
+    """The train artifact's manifest for the [train] overrides (trained, or a cache hit);
+    "steps_factor" multiplies `steps`."""
     over = dict(overrides)
     factor = int(over.pop("steps_factor", 1))
     section = {**ctx.section("train"), **over, "steps": steps * factor}
@@ -126,7 +126,6 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("study.json"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     ctx = RunContext(store=ArtifactStore(args.artifacts), config=load_config(None, []))
     latents = ctx.store.list_stage("latents")[-1]
     features = ctx.store.resolve(f"features@{latents.inputs['features']}")

@@ -26,8 +26,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from models.config import PREDICTIONS
+
 SPACINGS = ("trailing", "leading")
-PREDICTIONS = ("epsilon", "v", "x0")
 
 
 @dataclass(frozen=True)

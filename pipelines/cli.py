@@ -62,7 +62,8 @@ def _parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="synthetic shards -> every stage, with a summary")
     demo.add_argument("--out", default="demo_out", help="folder for shards, artifacts and figures")
     demo.add_argument("--scenarios", type=int, default=None,
-                      help="training scenarios (default: pipelines.demo.DEMO_SCENARIOS; validation and heldout: an eighth each)")
+                      help="training scenarios (default: pipelines.demo.DEMO_SCENARIOS); "
+                           "validation and heldout: an eighth each")
     demo.add_argument("--scale", type=float, default=1.0,
                       help="multiply the scenarios and the training steps (e.g. 4 for a longer run)")
     demo.add_argument("--steps", type=int, default=None,

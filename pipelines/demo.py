@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from models.config import DEMO_STEPS
 from pipelines.artifacts import ArtifactStore
 from pipelines.config import load_config
 from pipelines.execution import Execution, shared_clients
@@ -22,7 +23,6 @@ from pipelines.stages import STAGES
 from pipelines.stages import train as train_stage
 from pipelines.stages.evaluate import experiment_tables
 from pipelines.stages.base import RunContext
-from models.config import DEMO_STEPS
 from womd_curation.sources import HELDOUT_SPLIT
 from womd_curation.synthetic import SyntheticConfig, generate_shards
 

@@ -59,3 +59,13 @@ def encode(enc: StateEncoder, arrays: dict[str, np.ndarray], **kw) -> torch.Tens
 
 
 # -- the cosine schedule ---------------------------------------------------------------------
+
+
+def run_sampler(sampler, output, n: int, seed: int) -> torch.Tensor:
+    """Sample n 2-d points with `sampler` from seeded float64 noise; output(x, t) is the
+    model's output (noise, v or z0, as the sampler's config says)."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn((n, 2), generator=g, dtype=torch.float64)
+    for t in sampler.timesteps:
+        x = sampler.step(output(x, int(t)), int(t), x, g)
+    return x

@@ -192,3 +192,16 @@ def test_bad_config_exits_2(shards, tmp_path, capsys):
     assert _run("--input", str(shards), "--artifacts", str(tmp_path),
                 "--set", "curate.min_displacement_m=-1") == 2
     assert "curate.min_displacement_m" in capsys.readouterr().err
+
+
+def test_a_heldout_folder_is_its_own_split(shards, tmp_path):
+    """`heldout/` beside the WOMD splits is discovered as the split `heldout`; every other
+    split keeps its rows."""
+    root = tmp_path / "in"
+    shutil.copytree(shards, root)
+    generate_shards(root / "heldout", SyntheticConfig(num_scenarios=5, num_shards=1, seed=9))
+    assert _run("--input", str(root), "--artifacts", str(tmp_path / "art"), "--workers", "1") == 0
+    _, df = _report(tmp_path / "art")
+    assert df["split"].value_counts().sort("split").rows() == [
+        ("heldout", 5), ("training", 24), ("validation", 8)]
+    assert df.filter(pl.col("split") == "heldout")["shard"].str.starts_with("heldout/").all()

@@ -25,7 +25,7 @@ from models.samplers import DDIMConfig, DDIMSampler, DDPMConfig, DDPMSampler
 from models.schedule import NoiseSchedule
 from models.train import ema_update
 
-from _models import SHAPES, TINY, store_arrays
+from _models import SHAPES, TINY, run_sampler, store_arrays
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -49,14 +49,6 @@ def exact_output(prediction: str, alphas: torch.Tensor):
     return output
 
 
-def run(sampler, output, n: int, seed: int) -> torch.Tensor:
-    g = torch.Generator().manual_seed(seed)
-    x = torch.randn((n, 2), generator=g, dtype=torch.float64)
-    for t in sampler.timesteps:
-        x = sampler.step(output(x, int(t)), int(t), x, g)
-    return x
-
-
 @pytest.mark.parametrize("prediction", ["v", "x0"])
 @pytest.mark.parametrize("steps, eta", [(10, 0.0), (100, 0.0), (50, 1.0)])
 def test_ddim_parameterisations_give_the_same_samples(prediction, steps, eta):
@@ -64,8 +56,8 @@ def test_ddim_parameterisations_give_the_same_samples(prediction, steps, eta):
     for p in ("epsilon", prediction):
         samplers[p] = DDIMSampler(ALPHAS, DDIMConfig(eta=eta, clip_sample=False, prediction=p))
         samplers[p].set_timesteps(steps)
-    ref = run(samplers["epsilon"], exact_output("epsilon", ALPHAS.double()), 2000, seed=4)
-    got = run(samplers[prediction], exact_output(prediction, ALPHAS.double()), 2000, seed=4)
+    ref = run_sampler(samplers["epsilon"], exact_output("epsilon", ALPHAS.double()), 2000, seed=4)
+    got = run_sampler(samplers[prediction], exact_output(prediction, ALPHAS.double()), 2000, seed=4)
     np.testing.assert_allclose(got.numpy(), ref.numpy(), atol=1e-8)
     n = 2000
     assert bool(((got.mean(0) - MU).abs() < 5 * S / n ** 0.5).all()), got.mean(0)
@@ -73,9 +65,9 @@ def test_ddim_parameterisations_give_the_same_samples(prediction, steps, eta):
 
 @pytest.mark.parametrize("prediction", ["v", "x0"])
 def test_ddpm_parameterisations_give_the_same_samples(prediction):
-    ref = run(DDPMSampler(ALPHAS, DDPMConfig(clip_sample=False)),
+    ref = run_sampler(DDPMSampler(ALPHAS, DDPMConfig(clip_sample=False)),
               exact_output("epsilon", ALPHAS.double()), 500, seed=1)
-    got = run(DDPMSampler(ALPHAS, DDPMConfig(clip_sample=False, prediction=prediction)),
+    got = run_sampler(DDPMSampler(ALPHAS, DDPMConfig(clip_sample=False, prediction=prediction)),
               exact_output(prediction, ALPHAS.double()), 500, seed=1)
     np.testing.assert_allclose(got.numpy(), ref.numpy(), atol=1e-8)
 

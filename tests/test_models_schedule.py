@@ -16,7 +16,7 @@ from models.networks import LatentDiffusion
 from models.samplers import DDIMConfig, DDIMSampler, DDPMConfig, DDPMSampler
 from models.schedule import NoiseSchedule
 
-from _models import SHAPES, TINY
+from _models import SHAPES, TINY, run_sampler
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -144,14 +144,6 @@ def gaussian_eps(alphas: torch.Tensor, mu: torch.Tensor, s: torch.Tensor):
         ab = float(alphas[t])
         return (x - ab ** 0.5 * mu) * (1 - ab) ** 0.5 / (ab * s ** 2 + 1 - ab)
     return eps
-
-
-def run_sampler(sampler, eps, n: int, seed: int) -> torch.Tensor:
-    g = torch.Generator().manual_seed(seed)
-    x = torch.randn((n, 2), generator=g, dtype=torch.float64)
-    for t in sampler.timesteps:
-        x = sampler.step(eps(x, int(t)), int(t), x, g)
-    return x
 
 
 def test_ddim_eta1_is_ddpm_on_a_gaussian_target():

@@ -69,9 +69,8 @@ def find_split_shards(spec: str | os.PathLike, split: str | None = None) -> dict
     """Shards grouped by split.
 
     A folder whose subfolders are splits (WOMD's `training/`, `validation/`, `testing/`, and
-    `heldout/`) gives
-    one entry per split present; anything else is one split, named by `split` or else by
-    the folder (or the shard's folder) it is in. A URL: see :func:`find_url_split_shards`.
+    `heldout/`) gives one entry per split present; anything else is one split, named by
+    `split` or else by the folder (or the shard's folder) it is in. A URL: see :func:`find_url_split_shards`.
     """
     if storage.is_url(spec):
         return find_url_split_shards(str(spec), split)[1]
