@@ -323,6 +323,44 @@ class ArtifactWriter:
                                       f"(use force to replace it)")
         if wall_time_s is None:
             wall_time_s = time.monotonic() - self._t0
+
+        def make(table: dict[str, dict[str, Any]]) -> Manifest:
+            return Manifest(
+                stage=self.stage, fingerprint=self.fingerprint, schema_version=schema_version,
+                config=canon(dict(config), "config"), inputs=canon(dict(inputs), "inputs"),
+                counts=canon(dict(counts or {}), "counts"), wall_time_s=float(wall_time_s),
+                package_versions=dict(package_versions()),
+                created=datetime.now(timezone.utc).isoformat(timespec="microseconds"),
+                files=table, extra=canon(dict(extra or {}), "extra"))
+
+        return self._seal(make)
+
+    def commit_copy(self, manifest: Manifest) -> Manifest:
+        """Commit ``out_dir`` under a manifest made elsewhere (a pulled artifact): its files
+        must be exactly the manifest's (same paths, sizes and sha256), its config and inputs
+        must give this fingerprint; manifest.json is written verbatim (the same bytes as at
+        the source), last, and the staging directory renamed as by :meth:`commit`."""
+        self._check_active()
+        if manifest.ref != self.ref:
+            raise ArtifactError(f"cannot commit {self.ref} under the manifest of {manifest.ref}")
+        again = fingerprint(manifest.stage, manifest.schema_version, manifest.config,
+                            manifest.inputs)
+        if again != self.fingerprint:
+            raise ArtifactError(f"cannot commit {self.ref}: its manifest's config and inputs "
+                                f"give fingerprint {again}")
+
+        def check(table: dict[str, dict[str, Any]]) -> Manifest:
+            for rel in sorted(set(table) | set(manifest.files)):
+                if table.get(rel) != manifest.files.get(rel):
+                    what = ("missing" if rel not in table else "extra" if rel not in
+                            manifest.files else "digest or size mismatch")
+                    raise ArtifactError(f"cannot commit {self.ref}: {what}: {rel}")
+            return manifest
+
+        return self._seal(check)
+
+    def _seal(self, make: Callable[[dict[str, dict[str, Any]]], Manifest]) -> Manifest:
+        """Digest and fsync out_dir, ``make(file table)`` the manifest, write it last, install."""
         where: Path = self.out_dir  # what is being written, for the error message
         try:
             files, others = scan_files(self.out_dir)
@@ -337,13 +375,7 @@ class ArtifactWriter:
                 where = self.out_dir / rel
                 size, digest = hash_and_sync(where)
                 table[rel] = {"size": size, "sha256": digest}
-            manifest = Manifest(
-                stage=self.stage, fingerprint=self.fingerprint, schema_version=schema_version,
-                config=canon(dict(config), "config"), inputs=canon(dict(inputs), "inputs"),
-                counts=canon(dict(counts or {}), "counts"), wall_time_s=float(wall_time_s),
-                package_versions=dict(package_versions()),
-                created=datetime.now(timezone.utc).isoformat(timespec="microseconds"),
-                files=table, extra=canon(dict(extra or {}), "extra"))
+            manifest = make(table)
             where = self.out_dir / MANIFEST_NAME
             with open(where, "w") as f:
                 f.write(manifest.to_json())
