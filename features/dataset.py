@@ -7,6 +7,10 @@ and keeps the chunk that item i falls in, per array, so reading items in order d
 every chunk once. Random access touches one chunk per array and item: for shuffled training
 of a split that fits in memory, use :func:`load_split` (or a sampler that shuffles chunks,
 then items within a chunk).
+
+Every reader here takes a local folder or the fsspec URL of a pushed artifact's split group
+(``s3://bucket/store/features/<fp>/samples.zarr/training``): the chunks are then fetched by
+zarr's FsspecStore on demand, read-only, with the same one-chunk-per-array cache.
 """
 
 from __future__ import annotations
@@ -25,7 +29,19 @@ from features.schema import SAMPLE_ARRAY_NAMES
 
 
 def _open(path: str | Path) -> zarr.Group:
+    """A split group, read-only: a folder, or an fsspec URL (``s3://``, ``gs://``, ...) of a
+    pushed artifact's group, read in place through zarr's FsspecStore (credentials and
+    endpoint from the filesystem library's environment, as for ``--input``)."""
     return zarr.open_group(str(path), mode="r")
+
+
+def scan_table(path: str | Path, storage_options: dict[str, Any] | None = None):
+    """A Parquet table of an artifact (``index.parquet``, ``curation.parquet``,
+    ``results.parquet``) as a polars LazyFrame, from a path or an object-store URL (polars'
+    own reader; ``storage_options`` as polars takes them, default: its environment)."""
+    import polars as pl
+
+    return pl.scan_parquet(str(path), storage_options=storage_options)
 
 
 def _names(group: zarr.Group, names: Sequence[str] | None) -> tuple[str, ...]:

@@ -39,12 +39,26 @@ STORE_DIR = "samples.zarr"
 INDEX_NAME = "index"
 
 
-def split_group_path(store_path: str | Path, split: str | None) -> Path:
+def split_group_path(store_path: str | Path, split: str | None) -> Path | str:
     """The Zarr group of one split.
 
     `store_path` is a features artifact folder (holding ``samples.zarr``), a ``samples.zarr``
-    folder, or (with ``split=None``) the split's group itself.
+    folder, or (with ``split=None``) the split's group itself; or the fsspec URL of one of
+    those (a pushed artifact read in place, e.g. ``s3://bucket/store/features/<fp>``), for
+    which a URL is returned.
     """
+    from womd_curation import storage
+
+    if storage.is_url(store_path):
+        url = str(store_path).rstrip("/")
+        fs, root = storage.filesystem(url)
+        if fs.exists(f"{root}/{STORE_DIR}/zarr.json"):
+            url = storage.join(url, STORE_DIR)
+        if split is not None:
+            url = storage.join(url, split)
+        if not fs.exists(storage.filesystem(url)[1] + "/zarr.json"):
+            raise FileNotFoundError(f"no sample-store split group at {storage.redact(url)}")
+        return url
     path = Path(store_path)
     if (path / STORE_DIR).is_dir():
         path = path / STORE_DIR
@@ -71,8 +85,8 @@ class SplitReader:
 
     def __init__(self, group_path: str | Path, names: Sequence[str] | None = None,
                  resident_bytes: int = 1 << 30) -> None:
-        self.group_path = Path(group_path)
-        group = zarr.open_group(str(self.group_path), mode="r")
+        self.group_path = group_path  # a folder, or an fsspec URL (read in place)
+        group = zarr.open_group(str(group_path), mode="r")
         present = set(group.array_keys())
         if names is None:
             known = [n for n in SAMPLE_ARRAY_NAMES if n in present]

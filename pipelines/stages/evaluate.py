@@ -32,6 +32,7 @@ from models.evaluation import (EVAL_ARRAYS, Predict, bc_predict, constant_veloci
                                diffusion_predict, evaluate)
 from models.figures import plot_by_maneuver, plot_fanout, plot_sweep
 from models.planner import Planner
+from pipelines import selection
 from pipelines.artifacts import ArtifactStore, ArtifactWriter, Manifest
 from pipelines.config import ConfigError
 from pipelines.stages import features as features_stage
@@ -88,27 +89,38 @@ def experiments(config: dict[str, Any]) -> dict[str, list[RunSpec]]:
     return {name: plan[name] for name in chosen}
 
 
-def find_model(store: ArtifactStore, latents: Manifest, variant: str, preset: str) -> Manifest:
-    """The newest train artifact of a variant, on these latents, with this preset."""
+def find_model(store: ArtifactStore, latents: Manifest, variant: str, preset: str,
+               selection_fp: str | None = None) -> Manifest:
+    """The newest train artifact of a variant, on these latents, with this preset, trained on
+    the selection `selection_fp` (None: on every sample)."""
     want = train.VARIANTS[variant]
     hits = [m for m in store.list_stage(train.STAGE)
             if m.inputs.get(latents_stage.STAGE) == latents.fingerprint
             and m.config.get("preset") == preset
+            and m.inputs.get(selection.STAGE) == selection_fp
             and all(m.config["model"][k] == v for k, v in want.items())]
     if not hits:
         sets = " ".join(f"--set train.{k}={v}" for k, v in want.items())
+        if selection_fp:
+            sets += f" --set train.selection={selection.STAGE}@{selection_fp}"
         raise StageError(f"no trained {variant} model ({preset} preset) on {latents.ref}: run "
                          f"`pipelines run train --set train.preset={preset} {sets}`")
     return hits[-1]
 
 
-def load_scored_split(ctx: RunContext, features: Manifest, split: str, limit: int
+def load_scored_split(ctx: RunContext, features: Manifest, split: str, limit: int,
+                      rows: np.ndarray | None = None
                       ) -> tuple[dict[str, np.ndarray], pl.DataFrame]:
-    """(in-memory arrays, index rows) of the split scored, its first `limit` samples (0: all)."""
+    """(in-memory arrays, index rows) of the split scored, its first `limit` samples (0: all);
+    `rows`: the sorted sample indices of a selection (None: every sample)."""
     names = samples.splits(ctx.store, features)
     if split not in names:
         raise StageError(f"{features.ref} has no {split!r} split (it has {names})")
     arrays = load_split(samples.store_path(ctx.store, features) / split, EVAL_ARRAYS)
+    if rows is not None:
+        if not len(rows):
+            raise StageError(f"evaluate.selection has no {split!r} sample of {features.ref}")
+        arrays = {k: v[rows] for k, v in arrays.items()}
     if limit > 0:
         arrays = {k: v[:limit] for k, v in arrays.items()}
     if len(arrays["future"]) == 0 or not arrays["future_valid"].any():
@@ -116,13 +128,16 @@ def load_scored_split(ctx: RunContext, features: Manifest, split: str, limit: in
     index = pl.read_parquet(ctx.store.path(features_stage.STAGE, features.fingerprint)
                             / features_stage.INDEX_FILE,
                             columns=["split", "sample_index", "sample_id", "maneuver"])
-    index = index.filter(pl.col("split") == split).sort("sample_index").head(
-        len(arrays["future"]))
+    index = index.filter(pl.col("split") == split)
+    if rows is not None:
+        index = index.filter(pl.col("sample_index").is_in(rows.tolist()))
+    index = index.sort("sample_index").head(len(arrays["future"]))
     return arrays, index
 
 
 def run(ctx: RunContext) -> tuple[Manifest, bool]:
     config = ctx.section(STAGE)
+    chosen_ref = config.pop("selection", "")  # enters the fingerprint as an input, when set
     if config["split"] == "testing":
         raise StageError("evaluate needs ground-truth futures; WOMD's testing split has none: "
                          "use evaluate.split = \"validation\" (or \"heldout\")")
@@ -133,15 +148,24 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     preset = (ctx.section(train.STAGE)["preset"] if config["train_preset"] == "train"
               else config["train_preset"])
     variants = sorted({r.variant for runs in plan.values() for r in runs if r.variant})
-    models = {v: find_model(ctx.store, latents, v, preset) for v in variants}
+    chosen = selection.resolve(ctx.store, chosen_ref, features, "evaluate.selection")
+    trained_on = selection.resolve(ctx.store, ctx.section(train.STAGE).get("selection", ""),
+                                   features, "train.selection")
+    models = {v: find_model(ctx.store, latents, v, preset,
+                            trained_on[0].fingerprint if trained_on else None)
+              for v in variants}
     plan = {name: [replace(r, num_steps=models[r.variant].config["model"]["num_train_timesteps"])
                    if r.sampler == "ddpm" else r for r in runs] for name, runs in plan.items()}
     inputs = {latents_stage.STAGE: latents.fingerprint,
               samples.FEATURES_STAGE: features.fingerprint,
               **{f"{train.STAGE}.{v}": m.fingerprint for v, m in models.items()}}
+    rows = None
+    if chosen is not None:
+        inputs[selection.STAGE] = chosen[0].fingerprint
+        rows = selection.split_rows(chosen[1], config["split"])
 
     def build(writer: ArtifactWriter) -> dict:
-        return _evaluate(ctx, writer.out_dir, config, features, plan, models)
+        return _evaluate(ctx, writer.out_dir, config, features, plan, models, rows)
 
     return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
 
@@ -173,17 +197,20 @@ def _load_models(ctx: RunContext, models: dict[str, Manifest], device: torch.dev
 
 
 def _fanout_positions(index: pl.DataFrame, n: int) -> list[int]:
-    firsts = index.group_by("maneuver", maintain_order=True).first()
+    """Positions (rows of the scored arrays, = sample_index without a selection)."""
+    firsts = index.with_row_index("pos").group_by("maneuver", maintain_order=True).first()
     order = ["left", "right", "straight", "u_turn", "stationary"]
-    picks = [int(firsts.filter(pl.col("maneuver") == m)["sample_index"][0]) for m in order
+    picks = [int(firsts.filter(pl.col("maneuver") == m)["pos"][0]) for m in order
              if m in set(firsts["maneuver"].to_list())]
-    rest = [int(i) for i in index["sample_index"].to_list() if int(i) not in picks]
+    rest = [i for i in range(index.height) if i not in picks]
     return (picks + rest)[:n]
 
 
 def _evaluate(ctx: RunContext, out: Path, config: dict[str, Any], features: Manifest,
-              plan: dict[str, list[RunSpec]], models: dict[str, Manifest]) -> dict:
-    arrays, index = load_scored_split(ctx, features, config["split"], config["max_samples"])
+              plan: dict[str, list[RunSpec]], models: dict[str, Manifest],
+              rows: np.ndarray | None = None) -> dict:
+    arrays, index = load_scored_split(ctx, features, config["split"], config["max_samples"],
+                                      rows)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     loaded = _load_models(ctx, models, device)
     ks = sorted({config["k"], config["k_womd"]}, reverse=True)
@@ -301,7 +328,7 @@ def _figures(out: Path, plan, summary, results: pl.DataFrame, arrays, index: pl.
         scenes = [{name: a[p] for name, a in arrays.items()} for p in fan_pos]
         samples_ = {(i, name): kept[r.key][p] for name, r in panels.items()
                     for i, p in enumerate(fan_pos)}
-        by_pos = {int(r["sample_index"]): r for r in index.iter_rows(named=True)}
+        by_pos = dict(enumerate(index.iter_rows(named=True)))
         titles = [f"{by_pos[p]['sample_id']} ({by_pos[p]['maneuver']})" for p in fan_pos]
         written.append(plot_fanout(scenes, list(panels), samples_, titles, out / "fanout.png"))
     if "main" in plan:

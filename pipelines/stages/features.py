@@ -4,6 +4,7 @@ Artifact layout::
 
     samples.zarr/<split>/<array>    one Zarr v3 array per name of features.schema, (N, ...)
     index.parquet                   one row per sample, aligned with the arrays of its split
+    CARD.md, card.json              the dataset card (pipelines.card)
 
 Shards are Dask tasks; each returns its samples, which the driver keeps as a partial
 (uncompressed .npz, no pickle) so a killed run resumes. Assembly streams the partials in
@@ -30,6 +31,7 @@ from features.schema import SCHEMA_VERSION as SAMPLE_SCHEMA_VERSION
 from features.schema import sample_arrays
 from features.summary import sample_summary
 from pipelines.artifacts import ArtifactWriter, Manifest
+from pipelines.card import card_data, write_card
 from pipelines.config import ConfigError
 from pipelines.execution import run_tasks
 from pipelines.stages import curate
@@ -262,12 +264,14 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
         n = index.height
         maneuvers = (dict(sorted(Counter(index["maneuver"].to_list()).items()))
                      if n else {})
-        return {"samples": n,
+        counts = {"samples": n,
                 "samples_by_split": dict(sorted(Counter(index["split"].to_list()).items())),
                 "maneuvers": maneuvers, "store_bytes": store_bytes,
                 "bytes_per_sample": round(store_bytes / n, 1) if n else 0,
                 "store_to_input_ratio": round(store_bytes / input_bytes, 5) if input_bytes else 0,
                 "reference_path_records": slow}
+        write_card(writer.out_dir, writer.ref, card_data(upstream, config, counts, cfg))
+        return counts
 
     return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
 

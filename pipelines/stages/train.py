@@ -30,6 +30,7 @@ from models.data import gather_rows, load_split_data
 from models.inputs import input_statistics
 from models.networks import InputShapes, build_model, parameter_count
 from models.train import BEST, LATEST, Trainer
+from pipelines import selection
 from pipelines.artifacts import ArtifactWriter, Manifest
 from pipelines.config import ConfigError
 from pipelines.stages import latents as latents_stage
@@ -132,13 +133,16 @@ def _latents(ctx: RunContext, lat: Manifest, split: str) -> tuple[np.ndarray, np
 
 
 def load_data(ctx: RunContext, lat: Manifest, features: Manifest, split: str,
-              model: ModelConfig, complete_only: bool):
-    """(SplitData, number excluded as incomplete) of one split."""
+              model: ModelConfig, complete_only: bool, keep: np.ndarray | None = None):
+    """(SplitData, number excluded as incomplete) of one split; ``keep``: (N,) bool, the
+    samples of a selection (None: all)."""
     z, complete = _latents(ctx, lat, split)
     group = samples.open_split(ctx.store, features, split)
     select = complete if complete_only else np.ones(len(z), bool)
+    keep = np.ones(len(z), bool) if keep is None else keep
+    select = select & keep
     data = load_split_data(group, z, select, model.num_map_polylines)
-    return data, int(len(z) - select.sum())
+    return data, int(keep.sum() - select.sum())  # excluded among the kept samples
 
 
 def _stats_arrays(data) -> dict[str, np.ndarray]:
@@ -163,15 +167,34 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     names = samples.splits(ctx.store, features)
     if TRAIN_SPLIT not in names:
         raise StageError(f"{features.ref} has no {TRAIN_SPLIT!r} split (it has {names})")
+    chosen = selection.resolve(ctx.store, section.get("selection", ""), features,
+                               "train.selection")
+    if chosen is not None:
+        inputs[selection.STAGE] = chosen[0].fingerprint
 
     def build(writer: ArtifactWriter) -> dict:
-        return _train(ctx, writer, config, lat, features, pca, names)
+        return _train(ctx, writer, config, lat, features, pca, names,
+                      None if chosen is None else chosen[1])
 
     return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
 
 
+def _keep(rows, split: str, features: Manifest, required: bool) -> np.ndarray | None:
+    """The selection's mask of a split (None: no selection, or none of its samples is in
+    that split and ``required`` is false: the whole split is used)."""
+    if rows is None:
+        return None
+    n = int(features.counts.get("samples_by_split", {}).get(split, 0))
+    mask = selection.split_mask(rows, split, n)
+    if not mask.any():
+        if required:
+            raise StageError(f"train.selection has no {split!r} sample of {features.ref}")
+        return None
+    return mask
+
+
 def _train(ctx: RunContext, writer: ArtifactWriter, config: dict, lat: Manifest,
-           features: Manifest, pca: Manifest, names: list[str]) -> dict:
+           features: Manifest, pca: Manifest, names: list[str], rows=None) -> dict:
     mcfg = ModelConfig.from_dict(config["model"])
     tcfg = TrainConfig.from_dict(config["train"])
     device = _device(config["device"])
@@ -180,11 +203,13 @@ def _train(ctx: RunContext, writer: ArtifactWriter, config: dict, lat: Manifest,
     if codec.n_components != mcfg.latent_dim:
         raise StageError(f"{pca.ref} has {codec.n_components} components; the model expects "
                          f"{mcfg.latent_dim}")
-    train, excluded = load_data(ctx, lat, features, TRAIN_SPLIT, mcfg, config["complete_only"])
+    train, excluded = load_data(ctx, lat, features, TRAIN_SPLIT, mcfg, config["complete_only"],
+                                _keep(rows, TRAIN_SPLIT, features, True))
     if len(train) == 0:
         raise StageError(f"{features.ref}: zero training samples ({excluded} excluded as "
                          f"incomplete futures; set train.complete_only = false to use them)")
-    val, val_excluded = (load_data(ctx, lat, features, VAL_SPLIT, mcfg, True)
+    val, val_excluded = (load_data(ctx, lat, features, VAL_SPLIT, mcfg, True,
+                                   _keep(rows, VAL_SPLIT, features, False))
                          if VAL_SPLIT in names else (None, 0))
     map_shape = samples.open_split(ctx.store, features, TRAIN_SPLIT)["map"].shape
     shapes = InputShapes(map_points=int(map_shape[2]), map_channels=int(map_shape[3]))
