@@ -113,9 +113,45 @@ def _parser() -> argparse.ArgumentParser:
         if name != "ls":
             p.add_argument("ref", nargs="?" if name == "verify" else None,
                            help="STAGE or STAGE@FINGERPRINT")
+        else:
+            p.add_argument("--store", default=None,
+                           help="list a remote store (an fsspec URL or a folder) instead")
         p.add_argument("--artifacts", default=None)
         p.add_argument("--config", default=None)
+    _add_transfer_parsers(sub)
     return parser
+
+
+def _add_transfer_parsers(sub) -> None:
+    """push / pull / select (pipelines.artifacts.transfer, pipelines.selection)."""
+    push = sub.add_parser("push", help="copy artifacts (default: the newest chain) and their "
+                          "lineage's manifests to an fsspec URL or a folder")
+    push.add_argument("dest", help="s3://bucket/prefix, gs://..., any fsspec URL, or a folder")
+    push.add_argument("refs", nargs="*", metavar="STAGE@FINGERPRINT")
+    push.add_argument("--force", action="store_true",
+                      help="replace an artifact the destination holds with other bytes")
+    pull = sub.add_parser("pull", help="bring an artifact from an fsspec URL or a folder "
+                          "into the local store, verified")
+    pull.add_argument("src")
+    pull.add_argument("ref", metavar="STAGE[@FINGERPRINT]")
+    pull.add_argument("--with-upstream", action="store_true",
+                      help="and every ancestor the source holds")
+    pull.add_argument("--force", action="store_true",
+                      help="replace a local artifact that has other bytes")
+    select = sub.add_parser("select", help="a selection of a features artifact's samples "
+                            "from a polars SQL expression")
+    select.add_argument("--from", dest="ref", default="features", help="features[@FINGERPRINT]")
+    select.add_argument("--where", required=True,
+                        help="polars SQL expression, e.g. \"maneuver IN ('left', 'right')\"")
+    select.add_argument("--table", default="index", choices=("index", "curation", "results"),
+                        help="what the expression filters: index.parquet (default), the "
+                             "curate artifact's curation.parquet or an evaluate artifact's "
+                             "results.parquet")
+    select.add_argument("--evaluate", default=None, help="evaluate@FINGERPRINT for "
+                        "--table results (default: the newest on these features)")
+    for p in (push, pull, select):
+        p.add_argument("--artifacts", default=None)
+        p.add_argument("--config", default=None)
 
 
 def _store(args: argparse.Namespace, config: dict) -> ArtifactStore:
@@ -165,10 +201,20 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_ls(args: argparse.Namespace) -> int:
-    store = _store(args, load_config(args.config))
-    manifests = store.list_all()
+    if args.store:
+        from pipelines.artifacts.transfer import RemoteStore
+
+        remote = RemoteStore(args.store)
+        manifests, where = remote.list_all(), storage.redact(args.store)
+        lineage = remote.lineage_only()
+        if lineage:
+            print(f"{where}: {len(lineage)} lineage-only manifest(s) (no files): "
+                  + ", ".join(lineage))
+    else:
+        store = _store(args, load_config(args.config))
+        manifests, where = store.list_all(), store.root
     if not manifests:
-        print(f"no artifacts in {store.root}")
+        print(f"no artifacts in {where}")
     for m in manifests:
         counts = ", ".join(f"{k}={v}" for k, v in m.counts.items() if not isinstance(v, dict))
         print(f"{m.ref}  {m.created}  {counts}")
@@ -183,6 +229,58 @@ def cmd_show(args: argparse.Namespace) -> int:
     print(m.to_json())
     for stage, fp, upstream in store.lineage(m):
         print(f"  <- {stage}@{fp}" + ("" if upstream else " (missing)"))
+    if m.stage == "features":
+        from pipelines.card import CARD_MD
+
+        card = store.path(m.stage, m.fingerprint) / CARD_MD
+        print(card.read_text() if card.is_file() else
+              f"no dataset card: {m.ref} was built before cards existed")
+    return 0
+
+
+def cmd_push(args: argparse.Namespace) -> int:
+    from pipelines.artifacts.transfer import newest_chain, push
+
+    store = _store(args, load_config(args.config))
+    manifests = ([store.resolve(r) for r in args.refs] if args.refs
+                 else newest_chain(store, STAGES))
+    r = push(store, args.dest, manifests, force=args.force)
+    for ref in r.artifacts:
+        print(f"{ref}: pushed")
+    for ref in r.unchanged:
+        print(f"{ref}: already at {storage.redact(args.dest)}")
+    if r.lineage_only:
+        print(f"lineage manifests: {', '.join(r.lineage_only)}")
+    print(r.line())
+    return 0
+
+
+def cmd_pull(args: argparse.Namespace) -> int:
+    from pipelines.artifacts.transfer import pull
+
+    store = _store(args, load_config(args.config))
+    r = pull(store, args.src, args.ref, with_upstream=args.with_upstream, force=args.force)
+    for ref in r.artifacts:
+        print(f"{ref}: pulled")
+    for ref in r.unchanged:
+        print(f"{ref}: already here")
+    if r.lineage_only:
+        print(f"not pulled (only their manifests are at {storage.redact(args.src)}): "
+              f"{', '.join(r.lineage_only)}")
+    print(r.line())
+    return 0
+
+
+def cmd_select(args: argparse.Namespace) -> int:
+    from pipelines.selection import select_where
+
+    store = _store(args, load_config(args.config))
+    features = store.resolve(args.ref)
+    evaluate = store.resolve(args.evaluate) if args.evaluate else None
+    m, hit = select_where(store, features, args.where, args.table, evaluate)
+    print(f"{m.ref}: {m.counts['samples']} samples of {features.ref} "
+          f"{json.dumps(m.counts['samples_by_split'], sort_keys=True)}"
+          + (" (already there)" if hit else ""))
     return 0
 
 
@@ -254,7 +352,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 COMMANDS = {"run": cmd_run, "ls": cmd_ls, "show": cmd_show, "verify": cmd_verify,
             "synth": cmd_synth, "demo": cmd_demo, "plot": cmd_plot,
-            "export-predictions": cmd_export}
+            "export-predictions": cmd_export, "push": cmd_push, "pull": cmd_pull,
+            "select": cmd_select}
 
 
 class _StderrHandler(logging.StreamHandler):
