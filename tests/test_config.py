@@ -32,12 +32,13 @@ PAPER = {
     "train": {"preset": "tuned", "model": "diffusion", "goal": "route", "goal_dropout": 0.1,
               "steps": 0, "batch_size": 0, "checkpoint_every": 0, "prediction": "preset",
               "latent_scale": 0.0, "metre_weighting": -1.0, "ema_decay": -1.0, "noise_draws": 0,
-              "seed": 0, "precision": "fp32", "complete_only": True, "device": "auto"},
+              "seed": 0, "precision": "fp32", "complete_only": True, "device": "auto",
+              "selection": ""},
     "evaluate": {"experiment": "all", "split": "validation", "train_preset": "train", "k": 20,
                  "k_womd": 6, "sampler": "ddim", "num_steps": 100,
                  "sweep_steps": [10, 20, 50, 100, 200], "eta": 0.0, "clip_sample": True,
                  "init_noise_scale": 0.8, "guidance_weight": 0.0, "seed": 0,
-                 "batch_scenes": 64, "max_samples": 0, "fanout_scenes": 3},
+                 "batch_scenes": 64, "max_samples": 0, "fanout_scenes": 3, "selection": ""},
 }
 
 
@@ -140,7 +141,7 @@ BAD = [
      "evaluate (from --set optim.lr=1)"),
     (["train.lr=1"],
      "train.lr: unknown key; known keys: preset, model, goal, goal_dropout, steps, batch_size, "
-     "checkpoint_every, prediction, latent_scale, metre_weighting, ema_decay, noise_draws, seed, precision, complete_only, device (from --set train.lr=1)"),
+     "checkpoint_every, prediction, latent_scale, metre_weighting, ema_decay, noise_draws, seed, precision, complete_only, device, selection (from --set train.lr=1)"),
     (["curate.min_displacement_m=abc"],
      "curate.min_displacement_m: expected a float, got string 'abc' "
      "(from --set curate.min_displacement_m=abc)"),
