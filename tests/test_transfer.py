@@ -294,3 +294,31 @@ def test_pull_of_an_absent_artifact_is_one_line(pushed, tmp_path, capsys):
     assert "no artifact matches train at s3://" in err
     with pytest.raises(ArtifactError):
         transfer.RemoteStore(pushed).resolve("features@zz")
+
+
+def test_an_interrupted_pull_resumes_with_the_files_already_verified(server, chain, pushed,
+                                                                     tmp_path, monkeypatch):
+    _, store = chain
+    m = store.latest("features")
+    here = ArtifactStore(tmp_path / "art")
+    fs = transfer.RemoteStore(pushed).fs
+    real, calls = fs.get_file, []
+
+    def flaky(*a, **kw):
+        calls.append(1)
+        if len(calls) > 6:
+            raise ConnectionResetError("connection reset by peer")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(fs, "get_file", flaky)  # the connection drops after 6 files
+    with pytest.raises(ArtifactError, match="read failed: ConnectionResetError"):
+        transfer.pull(here, pushed, m.ref)
+    monkeypatch.setattr(fs, "get_file", real)
+    assert not here.exists("features", m.fingerprint)
+    parts = here.root / "features" / f".{m.fingerprint}.partial" / "parts"
+    kept = [p for p in parts.iterdir() if not p.name.startswith(".")]
+    assert 1 <= len(kept) <= 6
+    unique = {f["sha256"] for f in m.files.values()}
+    report = transfer.pull(here, pushed, m.ref)
+    assert (report.sent, report.skipped) == (len(unique) - len(kept), len(kept))
+    assert here.verify("features", m.fingerprint) == []
