@@ -113,9 +113,10 @@ def _parser() -> argparse.ArgumentParser:
         if name != "ls":
             p.add_argument("ref", nargs="?" if name == "verify" else None,
                            help="STAGE or STAGE@FINGERPRINT")
-        else:
+        if name != "show":
             p.add_argument("--store", default=None,
-                           help="list a remote store (an fsspec URL or a folder) instead")
+                           help=f"{name} a remote store (an fsspec URL or a folder) instead; "
+                                f"verify reads every object back")
         p.add_argument("--artifacts", default=None)
         p.add_argument("--config", default=None)
     _add_transfer_parsers(sub)
@@ -285,6 +286,13 @@ def cmd_select(args: argparse.Namespace) -> int:
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
+    if args.store:
+        from pipelines.artifacts.transfer import RemoteStore
+
+        remote = RemoteStore(args.store)
+        manifests = [remote.resolve(args.ref)] if args.ref else remote.list_all()
+        problems = {m.ref: remote.verify(m) for m in manifests}
+        return _print_verdicts(problems)
     store = _store(args, load_config(args.config))
     if args.ref:
         m = store.resolve(args.ref) if "@" in args.ref else store.latest(args.ref)
@@ -293,6 +301,10 @@ def cmd_verify(args: argparse.Namespace) -> int:
         problems = {m.ref: store.verify(m.stage, m.fingerprint)}
     else:
         problems = store.verify_all()
+    return _print_verdicts(problems)
+
+
+def _print_verdicts(problems: dict[str, list[str]]) -> int:
     bad = 0
     for ref, issues in sorted(problems.items()):
         print(f"{ref}: {'ok' if not issues else '; '.join(issues)}")

@@ -154,8 +154,11 @@ def test_a_corrupted_object_is_caught_on_pull(server, chain, tmp_path, capsys):
     (err,) = _errors(capsys)
     assert f"damaged/stats/{m.fingerprint}/{rel}: corrupt object" in err
     assert not ArtifactStore(art).exists("stats", m.fingerprint)
+    assert main(["verify", "--store", url]) == 1  # reads every object back
+    assert f"{m.ref}: digest mismatch: {rel}" in capsys.readouterr().out
     # a push sees the object changed (its ETag) and sends it again; then the pull succeeds
     assert transfer.push(store, url, [m]).sent == 1
+    assert main(["verify", "--store", url, m.ref]) == 0
     assert main(["pull", url, m.ref, "--artifacts", str(art)]) == 0
     assert ArtifactStore(art).verify("stats", m.fingerprint) == []
 

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from pipelines.artifacts.errors import ArtifactError, ArtifactNotFoundError
-from pipelines.artifacts.fingerprints import FP_RE, PREFIX_RE, STAGE_RE
+from pipelines.artifacts.fingerprints import FP_RE, PREFIX_RE, STAGE_RE, fingerprint
 from pipelines.artifacts.manifest import MANIFEST_NAME, Manifest
 from pipelines.artifacts.store import ArtifactStore
 from womd_curation import storage
@@ -188,6 +188,38 @@ class RemoteStore:
     def lineage(self, m: Manifest) -> list[tuple[str, str, Manifest | None]]:
         """Ancestors (depth first, each once): (stage, fp, manifest or None)."""
         return _lineage(m, self.lineage_manifest)
+
+    def verify(self, m: Manifest) -> list[str]:
+        """Read every object of a committed remote artifact back and check it against its
+        manifest (sizes from one listing, then sha256); one line per problem."""
+        problems = []
+        if fingerprint(m.stage, m.schema_version, m.config, m.inputs) != m.fingerprint:
+            problems.append(f"{m.ref}: manifest config/inputs give another fingerprint")
+        base = self.key(m.stage, m.fingerprint)
+        self.fs.invalidate_cache()
+        listed = {k[len(base) + 1:]: v for k, v in self.fs.find(base, detail=True).items()}
+        for rel in sorted(set(listed) - set(m.files) - {MANIFEST_NAME}):
+            problems.append(f"{m.ref}: extra object: {rel}")
+        todo = []
+        for rel, want in sorted(m.files.items()):
+            info = listed.get(rel)
+            if info is None:
+                problems.append(f"{m.ref}: missing object: {rel}")
+            elif int(info.get("size") or -1) != want["size"]:
+                problems.append(f"{m.ref}: size mismatch: {rel} is {info.get('size')} bytes, "
+                                f"manifest says {want['size']}")
+            else:
+                todo.append((rel, want))
+        lock = threading.Lock()
+
+        def one(item) -> None:
+            rel, want = item
+            if hashlib.sha256(self.fs.cat_file(f"{base}/{rel}")).hexdigest() != want["sha256"]:
+                with lock:
+                    problems.append(f"{m.ref}: digest mismatch: {rel}")
+
+        _run_all(one, todo)
+        return sorted(problems)
 
 
 def _lineage(m: Manifest, load: Callable[[str, str], Manifest | None]
