@@ -172,6 +172,9 @@ def test_train_runs_from_a_pulled_chain_without_shards(chain, pushed, tmp_path, 
     assert "not pulled (only their manifests" in out and store.latest("curate").ref in out
     here = ArtifactStore(art)
     assert sorted(here.stages()) == sorted(CHAIN)  # no curate artifact, no shards
+    capsys.readouterr()
+    assert main(["run", "latents", "--artifacts", str(art), "--no-progress"]) == 0
+    assert f"{lat.ref}: cache hit, skipped" in capsys.readouterr().out  # pulled = built here
     assert main(["run", "train", "--artifacts", str(art), *TRAIN]) == 0
     (m,) = here.list_stage("train")
     assert m.inputs["latents"] == lat.fingerprint and m.counts["steps"] == 2
@@ -325,3 +328,33 @@ def test_an_interrupted_pull_resumes_with_the_files_already_verified(server, cha
     report = transfer.pull(here, pushed, m.ref)
     assert (report.sent, report.skipped) == (len(unique) - len(kept), len(kept))
     assert here.verify("features", m.fingerprint) == []
+
+
+def test_a_folder_is_a_store_too(chain, tmp_path):
+    _, store = chain
+    m = store.latest("pca")
+    shared = tmp_path / "shared"
+    assert transfer.push(store, str(shared), [m]).sent == len(m.files)
+    assert transfer.RemoteStore(str(shared)).lineage_only() == sorted(
+        p.ref for _, _, p in store.lineage(m))  # stats, features, curate: manifests only
+    here = ArtifactStore(tmp_path / "art")
+    transfer.pull(here, str(shared), "pca")
+    assert _files(here.path("pca", m.fingerprint)) == _files(store.path("pca", m.fingerprint))
+    assert transfer.push(store, f"file://{shared}", [m]).sent == 0
+
+
+def test_a_selection_from_the_curation_table(chain):
+    from pipelines import selection
+
+    _, store = chain
+    features = store.latest("features")
+    sel, _ = selection.select_where(store, features, "ego_displacement_m > 30", "curation")
+    report = pl.read_parquet(store.path("curate", features.inputs["curate"]) / "curation.parquet")
+    index = pl.read_parquet(store.path("features", features.fingerprint) / "index.parquet")
+    far = report.filter(pl.col("kept") & (pl.col("ego_displacement_m") > 30))
+    rows = pl.read_parquet(store.path("selection", sel.fingerprint) / "selection.parquet")
+    want = index.join(far.select("shard", "record_index").with_columns(
+        pl.col("record_index").cast(pl.Int64)), on=["shard", "record_index"])
+    assert 0 < rows.height == want.height < index.height
+    assert sorted(rows["sample_id"].to_list()) == sorted(want["sample_id"].to_list())
+    assert sel.extra["query"] == {"where": "ego_displacement_m > 30", "table": "curation"}
