@@ -1,5 +1,10 @@
 """The `pipelines` command line: run stages, inspect and verify artifacts, make synthetic data."""
 
+# Imports: only light modules at the top (the parser, errors, the artifact store, the stage
+# names: `pipelines.stages.STAGES` imports a stage when it is looked up); a command imports
+# what only it needs inside its function, so that `pipelines --help` and the data stages never
+# import torch, and Dask is imported only where a cluster starts (tests/test_cli_imports.py).
+
 from __future__ import annotations
 
 import argparse

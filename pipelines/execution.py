@@ -4,6 +4,11 @@ Tasks are pure functions of (item, parameters) that return their result; the dri
 each result as a partial of the artifact being written, in whatever order tasks finish, and
 the stage assembles the partials in a fixed order afterwards. So the output does not depend
 on the number of workers, on the scheduler or on completion order.
+
+Without a scheduler, one worker (``--workers 1``) or a single task runs in this process
+(:func:`runs_in_process`): the same task functions on the same items, each result committed
+as it comes, so partials, resuming and the bytes are those of a cluster run, without the
+cluster's start (~2-3 s) or the transfer of every result from a worker process.
 """
 
 from __future__ import annotations
@@ -38,6 +43,13 @@ class Execution:
 
     def num_workers(self) -> int:
         return self.workers if self.workers > 0 else (os.cpu_count() or 1)
+
+
+def runs_in_process(execution: Execution, tasks: int) -> bool:
+    """True where `tasks` tasks run in this process rather than on Dask: no scheduler was
+    named and one worker is asked for, or there is at most one task (a cluster would add its
+    start and a result transfer, and run it no faster)."""
+    return execution.scheduler is None and (execution.num_workers() == 1 or tasks <= 1)
 
 
 _shared: contextvars.ContextVar[contextlib.ExitStack | None] = contextvars.ContextVar(
@@ -134,6 +146,8 @@ def map_tasks(label: str, fn: Callable[[Any], Any], items: Sequence[Any],
     """``[fn(item) for item in items]`` as Dask tasks (in item order); the first error raises."""
     if not items:
         return []
+    if runs_in_process(execution, len(items)):
+        return [fn(item) for item in items]
     with dask_client(execution) as client:
         from distributed import KilledWorker
 
@@ -182,6 +196,10 @@ def run_tasks(label: str, fn: Callable[..., Any], items: Sequence[Any], keys: Se
         return 0
     progress = Progress(label, len(todo), execution.progress)
     try:
+        if runs_in_process(execution, len(todo)):
+            for key, item in todo:
+                progress.update(commit(key, fn(item, **params)))
+            return len(todo)
         with dask_client(execution) as client:
             from distributed import KilledWorker, as_completed
 

@@ -131,6 +131,36 @@ def read_records(path: str | os.PathLike, check_crc: bool = True,
         records.close()
 
 
+def read_records_at(path: str | os.PathLike, where: Iterable[tuple[int, int]]
+                    ) -> Iterator[RawRecord]:
+    """Yield the records at the given ``(record index, byte offset)`` pairs of a local shard
+    (offsets in the uncompressed stream, as :func:`read_records` reports them), in the order
+    given, checking both CRCs; the bytes between them are not read.
+
+    For the records of a shard that an earlier full read located (e.g. the kept records of a
+    curation report): a shard whose bytes at an offset no longer hold an intact record raises
+    ShardError naming the file, index and offset. A GZIP shard is decompressed once.
+    """
+    path = Path(storage.local_path(path))
+    buf, _ = _open_bytes(path)
+    size = len(buf)
+    try:
+        for index, pos in where:
+            length, cause = (None, f"offset beyond the end of the file ({size} bytes)") \
+                if not 0 <= pos < size else _header_at(buf, pos, size)
+            if cause is not None:
+                raise ShardError(str(path), cause, pos, index)
+            start = pos + _HEADER.size
+            data = buf[start:start + length]  # bytes: the record's own copy
+            (data_crc,) = _FOOTER.unpack_from(buf, start + length)
+            if masked_crc32c(data) != data_crc:
+                raise ShardError(str(path), "data CRC mismatch (corrupt record)", pos, index)
+            yield RawRecord(index, pos, data)
+    finally:
+        if isinstance(buf, mmap.mmap):
+            buf.close()
+
+
 def _resync(buf, start: int, size: int) -> int | None:
     """The first position >= start where an intact record (both CRCs) begins, or None.
 
@@ -233,4 +263,5 @@ def write_records(path: str | os.PathLike, records: Iterable[bytes], gzip_compre
     return count
 
 
-__all__ = ["RawRecord", "frame_record", "masked_crc32c", "read_records", "write_records"]
+__all__ = ["RawRecord", "frame_record", "masked_crc32c", "read_records", "read_records_at",
+           "write_records"]

@@ -6,15 +6,18 @@ Artifact layout::
     index.parquet                   one row per sample, aligned with the arrays of its split
     CARD.md, card.json              the dataset card (pipelines.card)
 
-Shards are Dask tasks; each returns its samples, which the driver keeps as a partial
-(uncompressed .npz, no pickle) so a killed run resumes. Assembly streams the partials in
-(split, shard, record, ego) order into the store, so peak memory is one shard's samples.
+Shards are Dask tasks (or run in this process, see `pipelines.execution`); a task reads only
+the kept records of its shard, at the byte offsets the curation report holds, and returns its
+samples, which the driver keeps as a partial (uncompressed .npz, no pickle) so a killed run
+resumes. Assembly streams the partials in (split, shard, record, ego) order into the store, so
+peak memory is one shard's samples.
 """
 
 from __future__ import annotations
 
 import io
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,7 +42,9 @@ from pipelines.stages.curate import REFERENCE_KEY, ipc_bytes, read_ipc, referenc
 from pipelines.stages.base import RunContext, StageError, build_artifact
 from womd_curation import storage
 from womd_curation.decode import DecodeTally, decode_scenario
-from womd_curation.tfrecord import read_records
+from womd_curation.errors import ShardError
+from womd_curation.framing import RawRecord
+from womd_curation.tfrecord import read_records, read_records_at
 
 STAGE = "features"
 SCHEMA_VERSION = 1
@@ -59,6 +64,7 @@ class FeatureTask:
     path: str
     records: tuple[int, ...]
     egos: tuple[int, ...]
+    offsets: tuple[int, ...] = ()  # byte offsets of `records` (empty: scan the shard)
 
 
 def features_shard(task: FeatureTask, config: dict
@@ -71,14 +77,7 @@ def features_shard(task: FeatureTask, config: dict
     for record, ego in zip(task.records, task.egos):
         wanted.setdefault(record, []).append(ego)
     samples, rows = [], []
-    # Corrupt records the curation report accounts for (--on-error skip) are stepped over
-    # exactly as curation stepped over them, so record indices agree.
-    for raw in read_records(task.path, skip_corrupt=True):
-        if raw.index not in wanted:
-            continue
-        if raw.error is not None:
-            raise StageError(f"{raw.error} (a kept record of the curation report: was the "
-                             f"shard changed after curation?)")
+    for raw in _kept_records(task, wanted):
         scenario = decode_scenario(raw.data, path=task.path, offset=raw.offset,
                                    record_index=raw.index, tally=tally)
         where = f"{task.path} record {raw.index} at byte {raw.offset}"
@@ -108,6 +107,27 @@ def features_shard(task: FeatureTask, config: dict
     return arrays, rows, tally.reference
 
 
+def _kept_records(task: FeatureTask, wanted: dict[int, list[int]]) -> Iterator[RawRecord]:
+    """The kept records of a shard, in record order: a local shard is read only at their
+    byte offsets (each CRC-checked); an object is streamed whole, the others skipped."""
+    changed = "(a kept record of the curation report: was the shard changed after curation?)"
+    if task.offsets and not storage.is_url(task.path):
+        where = sorted(dict(zip(task.records, task.offsets)).items())
+        try:
+            yield from read_records_at(task.path, where)
+        except ShardError as e:
+            raise StageError(f"{e} {changed}") from None
+        return
+    # Corrupt records the curation report accounts for (--on-error skip) are stepped over
+    # exactly as curation stepped over them, so record indices agree.
+    for raw in read_records(task.path, skip_corrupt=True):
+        if raw.index not in wanted:
+            continue
+        if raw.error is not None:
+            raise StageError(f"{raw.error} {changed}")
+        yield raw
+
+
 def _check_finite(sample: dict[str, np.ndarray], where: str) -> None:
     """The sample store never holds NaN or inf: a sample with one is an error, not data."""
     for name, a in sample.items():
@@ -130,10 +150,10 @@ def _load_npz(data: bytes) -> dict[str, np.ndarray]:
 def plan_tasks(report: pl.DataFrame, input_root: Path | str) -> list[FeatureTask]:
     """One task per shard of the report (in report order), with its kept (record, ego) pairs."""
     kept = (report.filter(pl.col("kept")).group_by("split", "shard", maintain_order=True)
-            .agg("record_index", "ego_track_index"))
-    pairs = {(split, shard): (records, egos) for split, shard, records, egos in kept.iter_rows()}
+            .agg("record_index", "ego_track_index", "byte_offset"))
+    pairs = {(split, shard): lists for split, shard, *lists in kept.iter_rows()}
     return [FeatureTask(split, shard, storage.join(str(input_root), shard),
-                        *(tuple(v) for v in pairs.get((split, shard), ((), ()))))
+                        *(tuple(v) for v in pairs.get((split, shard), ((), (), ()))))
             for split, shard in report.select("split", "shard").unique(maintain_order=True)
             .iter_rows()]
 
