@@ -1,0 +1,186 @@
+"""End to end through the command line, on real-size records: what a user of `pipelines` gets.
+
+    .venv/bin/python benchmarks/bench_cli.py [--records real|synthetic] [--per-shard 150]
+        [--shards 4] [--repeats 3] [--tree PATH] [--skip-scaling]
+
+Every number is the wall time of `python -m pipelines.cli ...` subprocesses on a fresh artifact
+store (so input digests are computed, as on a first run), median of `--repeats`:
+
+- `pipelines --help`;
+- `run curate` on one shard (the fixed cost of a command: start-up, imports, digests, the
+  report) and `run features` after it;
+- marginal rates, `--workers 1`: (records or kept samples of `--shards` shards minus those of
+  one shard) / (the difference of their wall times), so that fixed costs cancel; "curate +
+  features" is kept samples per second of both commands together;
+- `run data` (curate .. latents) with `--workers 1` and `--workers 2` on `--shards` shards
+  of synthetic real-size records (whatever `--records`: PCA cannot fit copies of one scene),
+  the speed-up, and the driver's serial share of the 2-worker run: the part of its wall time
+  outside the shard tasks, from the stages' own timings (`pipelines run` logs per stage
+  "built in S s"; the shard-task phases are timed in-process by wrapping
+  `pipelines.execution.run_tasks`, see `_SHARE`).
+
+`--records real` (default where ../shared/womd_samples exists) replicates the one real WOMD
+scenario there into shards (ego = tracks_to_predict: its SDC does not move, so with ego = sdc
+nothing would be kept; 2 of its 3 candidates are kept); `synthetic` writes `pipelines synth
+--size real` shards (ego = sdc). `--tree PATH` runs the CLI of another checkout (e.g. a base
+worktree, `git worktree add /tmp/base main`) with this interpreter, for an A/B on one machine.
+On a shared machine the numbers are noisy: compare medians, and rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+REAL_SAMPLE = REPO.parent / "shared" / "womd_samples" / "motion_data_one_scenario.tfrecord"
+
+# Runs the CLI in-process with the shard-task phases timed: prints "tasks S" per phase.
+_SHARE = """
+import sys, time
+import pipelines.execution as ex
+from pipelines.cli import main
+inner = ex.run_tasks
+def timed(*a, **kw):
+    t = time.perf_counter()
+    try:
+        return inner(*a, **kw)
+    finally:
+        print(f"tasks {time.perf_counter() - t:.4f}", file=sys.stderr)
+ex.run_tasks = timed
+for name in ("curate", "features"):
+    __import__(f"pipelines.stages.{name}", fromlist=["run_tasks"]).run_tasks = timed
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
+"""
+
+
+def make_shards(root: Path, records: str, per_shard: int, shards: int) -> list[str]:
+    """`shards` shards of `per_shard` records under root/training; the curate overrides."""
+    from womd_curation.synthetic import SyntheticConfig, generate_shards
+    from womd_curation.tfrecord import read_records, write_records
+
+    out = root / "training"
+    out.mkdir(parents=True, exist_ok=True)
+    if records == "real":
+        data = next(read_records(REAL_SAMPLE)).data
+        for i in range(shards):
+            write_records(out / f"real.tfrecord-{i:05d}-of-{shards:05d}", [data] * per_shard)
+        return ["--set", "curate.ego=tracks_to_predict"]
+    generate_shards(out, SyntheticConfig(num_scenarios=per_shard * shards, num_shards=shards,
+                                         seed=1, size="real"))
+    return []
+
+
+def cli(tree: Path, *args: str, script: str | None = None) -> tuple[float, str]:
+    """Wall time and stderr of one `pipelines` command run from `tree`."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    cmd = [sys.executable, *(["-c", script, *args] if script else ["-m", "pipelines.cli",
+                                                                     *args])]
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if proc.returncode not in (0,) and "--help" not in args:
+        raise SystemExit(f"{' '.join(args)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
+    return wall, proc.stdout + proc.stderr
+
+
+def _count(out: str, stage: str, key: str) -> int:
+    m = re.search(rf"^{stage}@\w+: .*?(\{{.*\}})$", out, re.M)
+    import json
+
+    return int(json.loads(m.group(1))[key])
+
+
+def curate_features(tree: Path, shards: Path, art: Path, overrides: list[str]) -> dict:
+    """Walls of `run curate` and `run features`, `--workers 1`, fresh store; counts."""
+    common = ["--artifacts", str(art), "--workers", "1", "--no-progress", *overrides]
+    tc, out_c = cli(tree, "run", "curate", "--input", str(shards), *common)
+    tf, out_f = cli(tree, "run", "features", *common)
+    return {"curate": tc, "features": tf, "records": _count(out_c, "curate", "records"),
+            "kept": _count(out_f, "features", "samples")}
+
+
+def run_data(tree: Path, shards: Path, art: Path, overrides: list[str], workers: int
+             ) -> tuple[float, float]:
+    """Wall of `run data` (fresh store) and the time of its shard-task phases."""
+    wall, out = cli(tree, "run", "data", "--input", str(shards), "--artifacts", str(art),
+                    "--workers", str(workers), "--no-progress", *overrides, script=_SHARE)
+    return wall, sum(float(x) for x in re.findall(r"^tasks ([\d.]+)$", out, re.M))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--records", choices=("real", "synthetic"),
+                    default="real" if REAL_SAMPLE.is_file() else "synthetic")
+    ap.add_argument("--per-shard", type=int, default=150)
+    ap.add_argument("--shards", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--tree", type=Path, default=REPO, help="the checkout whose CLI is run")
+    ap.add_argument("--skip-scaling", action="store_true", help="leave out `run data` 1 -> 2")
+    args = ap.parse_args()
+    tree = args.tree.resolve()
+    med = statistics.median
+    with tempfile.TemporaryDirectory(prefix="bench_cli_") as tmp:
+        work = Path(tmp)
+        small, large = work / "one", work / "many"
+        overrides = make_shards(small, args.records, args.per_shard, 1)
+        make_shards(large, args.records, args.per_shard, args.shards)
+        mb = sum(p.stat().st_size for p in (large / "training").iterdir()) / 1e6
+        print(f"CLI of {tree}; {args.records} records, {args.per_shard} per shard, 1 and "
+              f"{args.shards} shards ({mb:.0f} MB); {os.cpu_count()} cores, load average "
+              f"{os.getloadavg()[0]:.1f} at start; medians of {args.repeats}")
+        cli(tree, "--help")  # warm: the OS file cache, numba's on-disk cache
+        curate_features(tree, small, work / "warm", overrides)
+        helps = [cli(tree, "--help")[0] for _ in range(args.repeats)]
+        one, many = [], []
+        for r in range(args.repeats):
+            one.append(curate_features(tree, small, work / f"a1-{r}", overrides))
+            many.append(curate_features(tree, large, work / f"aN-{r}", overrides))
+        print(f"\n{'pipelines --help':<44} {med(helps):8.2f} s   (target <= 1 s)")
+        c1 = med(x["curate"] for x in one)
+        print(f"{'run curate, 1 shard, --workers 1':<44} {c1:8.2f} s   (target <= 2.5 s)")
+        print(f"{'run features, 1 shard, --workers 1':<44} "
+              f"{med(x['features'] for x in one):8.2f} s")
+        d_rec = many[0]["records"] - one[0]["records"]
+        d_kept = many[0]["kept"] - one[0]["kept"]
+        rates = {
+            "curate records/s": [d_rec / (b["curate"] - a["curate"]) for a, b in zip(one, many)],
+            "features kept/s": [d_kept / (b["features"] - a["features"])
+                                for a, b in zip(one, many)],
+            "curate + features kept/s": [
+                d_kept / (b["curate"] + b["features"] - a["curate"] - a["features"])
+                for a, b in zip(one, many)]}
+        print(f"\nmarginal, --workers 1 ({one[0]['records']} -> {many[0]['records']} records, "
+              f"{one[0]['kept']} -> {many[0]['kept']} kept)")
+        for name, values in rates.items():
+            print(f"  {name:<42} {med(values):8.0f}   (runs: "
+                  f"{', '.join(f'{v:.0f}' for v in values)})")
+        print("  target: curate + features >= 200 kept/s per worker (stretch 300)")
+        if args.skip_scaling:
+            return
+        # Synthetic scenes: PCA cannot fit copies of one scenario (rank 1).
+        synth = work / "synth"
+        make_shards(synth, "synthetic", args.per_shard, args.shards)
+        walls: dict[int, list[tuple[float, float]]] = {1: [], 2: []}
+        for r in range(args.repeats):
+            for w in (1, 2):
+                walls[w].append(run_data(tree, synth, work / f"d{w}-{r}", [], w))
+        w1, w2 = med(w for w, _ in walls[1]), med(w for w, _ in walls[2])
+        serial = med((w - t) / w for w, t in walls[2])
+        print(f"\nrun data, {args.shards} shards of {args.per_shard} synthetic real-size records "
+              f"(ego = sdc): --workers 1 {w1:.2f} s, --workers 2 "
+              f"{w2:.2f} s: speed-up {w1 / w2:.2f}x (target >= 1.8x); driver's serial share "
+              f"of the 2-worker run (outside the shard tasks) {serial:.0%}")
+        print(f"load average at end {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
