@@ -30,6 +30,7 @@ On a shared machine the numbers are noisy: compare medians, and rerun.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import statistics
@@ -94,8 +95,6 @@ def cli(tree: Path, *args: str, script: str | None = None) -> tuple[float, str]:
 
 def _count(out: str, stage: str, key: str) -> int:
     m = re.search(rf"^{stage}@\w+: .*?(\{{.*\}})$", out, re.M)
-    import json
-
     return int(json.loads(m.group(1))[key])
 
 
@@ -116,6 +115,30 @@ def run_data(tree: Path, shards: Path, art: Path, overrides: list[str], workers:
     return wall, sum(float(x) for x in re.findall(r"^tasks ([\d.]+)$", out, re.M))
 
 
+def _report_tree(name: str, one: list[dict], many: list[dict], helps: list[float]) -> None:
+    med = statistics.median
+    print(f"\n[{name}]")
+    print(f"{'pipelines --help':<44} {med(helps):8.2f} s   (target <= 1 s)")
+    c1 = med(x["curate"] for x in one)
+    print(f"{'run curate, 1 shard, --workers 1':<44} {c1:8.2f} s   (target <= 2.5 s)")
+    print(f"{'run features, 1 shard, --workers 1':<44} "
+          f"{med(x['features'] for x in one):8.2f} s")
+    d_rec = many[0]["records"] - one[0]["records"]
+    d_kept = many[0]["kept"] - one[0]["kept"]
+    rates = {
+        "curate records/s": [d_rec / (b["curate"] - a["curate"]) for a, b in zip(one, many)],
+        "features kept/s": [d_kept / (b["features"] - a["features"]) for a, b in zip(one, many)],
+        "curate + features kept/s": [
+            d_kept / (b["curate"] + b["features"] - a["curate"] - a["features"])
+            for a, b in zip(one, many)]}
+    print(f"marginal, --workers 1 ({one[0]['records']} -> {many[0]['records']} records, "
+          f"{one[0]['kept']} -> {many[0]['kept']} kept)")
+    for label, values in rates.items():
+        print(f"  {label:<42} {med(values):8.0f}   (runs: "
+              f"{', '.join(f'{v:.0f}' for v in values)})")
+    print("  target: curate + features >= 200 kept/s per worker (stretch 300)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--records", choices=("real", "synthetic"),
@@ -123,10 +146,12 @@ def main() -> None:
     ap.add_argument("--per-shard", type=int, default=150)
     ap.add_argument("--shards", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--tree", type=Path, default=REPO, help="the checkout whose CLI is run")
+    ap.add_argument("--tree", type=Path, action="append", default=[],
+                    help="a checkout whose CLI is run (default: this one); give two (e.g. a "
+                         "base worktree and this one) to interleave their runs")
     ap.add_argument("--skip-scaling", action="store_true", help="leave out `run data` 1 -> 2")
     args = ap.parse_args()
-    tree = args.tree.resolve()
+    trees = [t.resolve() for t in args.tree] or [REPO]
     med = statistics.median
     with tempfile.TemporaryDirectory(prefix="bench_cli_") as tmp:
         work = Path(tmp)
@@ -134,51 +159,42 @@ def main() -> None:
         overrides = make_shards(small, args.records, args.per_shard, 1)
         make_shards(large, args.records, args.per_shard, args.shards)
         mb = sum(p.stat().st_size for p in (large / "training").iterdir()) / 1e6
-        print(f"CLI of {tree}; {args.records} records, {args.per_shard} per shard, 1 and "
-              f"{args.shards} shards ({mb:.0f} MB); {os.cpu_count()} cores, load average "
-              f"{os.getloadavg()[0]:.1f} at start; medians of {args.repeats}")
-        cli(tree, "--help")  # warm: the OS file cache, numba's on-disk cache
-        curate_features(tree, small, work / "warm", overrides)
-        helps = [cli(tree, "--help")[0] for _ in range(args.repeats)]
-        one, many = [], []
+        print(f"CLI of {', '.join(map(str, trees))}; {args.records} records, {args.per_shard} "
+              f"per shard, 1 and {args.shards} shards ({mb:.0f} MB); {os.cpu_count()} cores, "
+              f"load average {os.getloadavg()[0]:.1f} at start; medians of {args.repeats}, "
+              f"the trees' runs interleaved")
+        for i, tree in enumerate(trees):  # warm: the OS file cache, numba's on-disk cache
+            cli(tree, "--help")
+            curate_features(tree, small, work / f"warm{i}", overrides)
+        helps = {t: [] for t in trees}
+        one = {t: [] for t in trees}
+        many = {t: [] for t in trees}
         for r in range(args.repeats):
-            one.append(curate_features(tree, small, work / f"a1-{r}", overrides))
-            many.append(curate_features(tree, large, work / f"aN-{r}", overrides))
-        print(f"\n{'pipelines --help':<44} {med(helps):8.2f} s   (target <= 1 s)")
-        c1 = med(x["curate"] for x in one)
-        print(f"{'run curate, 1 shard, --workers 1':<44} {c1:8.2f} s   (target <= 2.5 s)")
-        print(f"{'run features, 1 shard, --workers 1':<44} "
-              f"{med(x['features'] for x in one):8.2f} s")
-        d_rec = many[0]["records"] - one[0]["records"]
-        d_kept = many[0]["kept"] - one[0]["kept"]
-        rates = {
-            "curate records/s": [d_rec / (b["curate"] - a["curate"]) for a, b in zip(one, many)],
-            "features kept/s": [d_kept / (b["features"] - a["features"])
-                                for a, b in zip(one, many)],
-            "curate + features kept/s": [
-                d_kept / (b["curate"] + b["features"] - a["curate"] - a["features"])
-                for a, b in zip(one, many)]}
-        print(f"\nmarginal, --workers 1 ({one[0]['records']} -> {many[0]['records']} records, "
-              f"{one[0]['kept']} -> {many[0]['kept']} kept)")
-        for name, values in rates.items():
-            print(f"  {name:<42} {med(values):8.0f}   (runs: "
-                  f"{', '.join(f'{v:.0f}' for v in values)})")
-        print("  target: curate + features >= 200 kept/s per worker (stretch 300)")
+            for i, tree in enumerate(trees):
+                helps[tree].append(cli(tree, "--help")[0])
+                one[tree].append(curate_features(tree, small, work / f"a1-{i}-{r}", overrides))
+                many[tree].append(curate_features(tree, large, work / f"aN-{i}-{r}", overrides))
+        for tree in trees:
+            _report_tree(str(tree), one[tree], many[tree], helps[tree])
         if args.skip_scaling:
             return
         # Synthetic scenes: PCA cannot fit copies of one scenario (rank 1).
         synth = work / "synth"
         make_shards(synth, "synthetic", args.per_shard, args.shards)
-        walls: dict[int, list[tuple[float, float]]] = {1: [], 2: []}
+        walls = {(t, w): [] for t in trees for w in (1, 2)}
         for r in range(args.repeats):
-            for w in (1, 2):
-                walls[w].append(run_data(tree, synth, work / f"d{w}-{r}", [], w))
-        w1, w2 = med(w for w, _ in walls[1]), med(w for w, _ in walls[2])
-        serial = med((w - t) / w for w, t in walls[2])
-        print(f"\nrun data, {args.shards} shards of {args.per_shard} synthetic real-size records "
-              f"(ego = sdc): --workers 1 {w1:.2f} s, --workers 2 "
-              f"{w2:.2f} s: speed-up {w1 / w2:.2f}x (target >= 1.8x); driver's serial share "
-              f"of the 2-worker run (outside the shard tasks) {serial:.0%}")
+            for i, tree in enumerate(trees):
+                for w in (1, 2):
+                    walls[tree, w].append(run_data(tree, synth, work / f"d{i}-{w}-{r}", [], w))
+        print(f"\nrun data, {args.shards} shards of {args.per_shard} synthetic real-size "
+              f"records (ego = sdc); target >= 1.8x")
+        for tree in trees:
+            w1 = med(w for w, _ in walls[tree, 1])
+            w2 = med(w for w, _ in walls[tree, 2])
+            serial = med((w - t) / w for w, t in walls[tree, 2])
+            print(f"  [{tree}] --workers 1 {w1:.2f} s, --workers 2 {w2:.2f} s: speed-up "
+                  f"{w1 / w2:.2f}x; driver's serial share of the 2-worker run (outside the "
+                  f"shard tasks) {serial:.0%}")
         print(f"load average at end {os.getloadavg()[0]:.1f}")
 
 

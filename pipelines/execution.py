@@ -18,6 +18,7 @@ import contextvars
 import logging
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import CancelledError
@@ -227,3 +228,68 @@ def run_tasks(label: str, fn: Callable[..., Any], items: Sequence[Any], keys: Se
     finally:
         progress.close()
     return len(todo)
+
+
+class _Stopped(Exception):
+    """The tasks failed: an assembly waiting for their results stops."""
+
+
+class Assembly:
+    """Runs ``consume(wait)`` in a thread beside the tasks, so that assembling their results
+    in key order overlaps the tasks instead of following them.
+
+    ``wait(key)`` returns once ``key`` is done (committed before, ``done(key)``, or announced
+    by :meth:`committed` from the commit callback). :meth:`result` joins the thread and returns
+    what ``consume`` returned, or raises its error. Leaving the with-block on an error (a task
+    failed) stops a waiting ``consume``. The output is that of assembling after the tasks:
+    ``consume`` sees the results in the same order either way.
+    """
+
+    def __init__(self, consume: Callable[[Callable[[str], None]], Any],
+                 done: Callable[[str], bool]) -> None:
+        self._consume, self._done = consume, done
+        self._cond = threading.Condition()
+        self._keys: set[str] = set()
+        self._stop = False
+        self._value: Any = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="assembly", daemon=True)
+
+    def __enter__(self) -> Assembly:
+        self._thread.start()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            with self._cond:
+                self._stop = True
+                self._cond.notify_all()
+            self._thread.join()
+
+    def committed(self, key: str) -> None:
+        with self._cond:
+            self._keys.add(key)
+            self._cond.notify_all()
+
+    def _wait(self, key: str) -> None:
+        if self._done(key):
+            return
+        with self._cond:
+            while key not in self._keys:
+                if self._stop:
+                    raise _Stopped
+                self._cond.wait()
+
+    def _run(self) -> None:
+        try:
+            self._value = self._consume(self._wait)
+        except _Stopped:
+            pass
+        except BaseException as e:  # re-raised by result(), in the driver's thread
+            self._error = e
+
+    def result(self) -> Any:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._value

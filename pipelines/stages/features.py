@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import io
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,7 +36,7 @@ from features.summary import sample_summary
 from pipelines.artifacts import ArtifactWriter, Manifest
 from pipelines.card import card_data, write_card
 from pipelines.config import ConfigError
-from pipelines.execution import run_tasks
+from pipelines.execution import Assembly, run_tasks
 from pipelines.stages import curate
 from pipelines.stages.curate import REFERENCE_KEY, ipc_bytes, read_ipc, reference_path_records
 from pipelines.stages.base import RunContext, StageError, build_artifact
@@ -194,9 +194,11 @@ class _ChunkAligned:
 
 
 def _write_store(writer: ArtifactWriter, tasks: list[FeatureTask], keys: list[str],
-                 cfg: FeatureConfig) -> tuple[pl.DataFrame, int]:
-    """Stream the partials into samples.zarr; return the sample index and the number of
-    records the reference decoder read."""
+                 cfg: FeatureConfig, wait: Callable[[str], None] = lambda key: None
+                 ) -> tuple[pl.DataFrame, int]:
+    """Stream the partials into samples.zarr, in task order (`wait(key)` returns once a
+    partial is committed); return the sample index and the number of records the reference
+    decoder read."""
     specs = sample_arrays(cfg)
     root = zarr.open_group(writer.out_dir / STORE, mode="w")
     root.attrs["sample_schema_version"] = SAMPLE_SCHEMA_VERSION
@@ -216,6 +218,7 @@ def _write_store(writer: ArtifactWriter, tasks: list[FeatureTask], keys: list[st
     index, filled = [], Counter()
     slow = 0
     for task, key in zip(tasks, keys):
+        wait(key)
         shard_arrays = _load_npz(writer.read_partial_bytes(f"{key}.npz"))
         table = read_ipc(writer.read_partial_bytes(f"{key}.rows"))
         slow += reference_path_records(table)
@@ -271,12 +274,18 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
             table = pa.Table.from_pylist(rows)
             writer.write_partial_bytes(f"{key}.rows", ipc_bytes(table.replace_schema_metadata(
                 {REFERENCE_KEY: str(slow).encode()})))
+            assembly.committed(key)
             return len(rows)
 
-        run_tasks(STAGE, features_shard, tasks, keys,
-                  lambda k: writer.has_partial(f"{k}.rows"), commit, ctx.execution,
-                  config=config)
-        index, slow = _write_store(writer, tasks, keys, cfg)
+        def done(key: str) -> bool:
+            return writer.has_partial(f"{key}.rows")
+
+        # The store is written beside the tasks, shard after shard as they are committed.
+        with Assembly(lambda wait: _write_store(writer, tasks, keys, cfg, wait),
+                      done) as assembly:
+            run_tasks(STAGE, features_shard, tasks, keys, done, commit, ctx.execution,
+                      config=config)
+        index, slow = assembly.result()
         pq.write_table(index.to_arrow(), writer.out_dir / INDEX_FILE, compression="zstd")
         store_bytes = sum(f.stat().st_size for f in (writer.out_dir / STORE).rglob("*")
                           if f.is_file())
