@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/bench_cli.py [--records real|synthetic] [--per-shard 150]
         [--shards 4] [--repeats 3] [--tree PATH] [--skip-scaling]
 
-Every number is the wall time of `python -m pipelines.cli ...` subprocesses on a fresh artifact
+Every number is the wall time (and the CPU time of its processes, which a busy machine
+perturbs less) of `python -m pipelines.cli ...` subprocesses on a fresh artifact
 store (so input digests are computed, as on a first run), median of `--repeats`:
 
 - `pipelines --help`;
@@ -33,6 +34,7 @@ import argparse
 import json
 import os
 import re
+import resource
 import statistics
 import subprocess
 import sys
@@ -80,17 +82,23 @@ def make_shards(root: Path, records: str, per_shard: int, shards: int) -> list[s
     return []
 
 
-def cli(tree: Path, *args: str, script: str | None = None) -> tuple[float, str]:
-    """Wall time and stderr of one `pipelines` command run from `tree`."""
+def _cpu_children() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def cli(tree: Path, *args: str, script: str | None = None) -> tuple[float, float, str]:
+    """Wall time, CPU time (its processes together) and output of one `pipelines` command
+    run from `tree`."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     cmd = [sys.executable, *(["-c", script, *args] if script else ["-m", "pipelines.cli",
                                                                      *args])]
-    t = time.perf_counter()
+    c, t = _cpu_children(), time.perf_counter()
     proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
-    wall = time.perf_counter() - t
+    wall, cpu = time.perf_counter() - t, _cpu_children() - c
     if proc.returncode not in (0,) and "--help" not in args:
         raise SystemExit(f"{' '.join(args)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
-    return wall, proc.stdout + proc.stderr
+    return wall, cpu, proc.stdout + proc.stderr
 
 
 def _count(out: str, stage: str, key: str) -> int:
@@ -99,43 +107,44 @@ def _count(out: str, stage: str, key: str) -> int:
 
 
 def curate_features(tree: Path, shards: Path, art: Path, overrides: list[str]) -> dict:
-    """Walls of `run curate` and `run features`, `--workers 1`, fresh store; counts."""
+    """Wall and CPU seconds of `run curate` and `run features`, `--workers 1`, fresh store;
+    counts."""
     common = ["--artifacts", str(art), "--workers", "1", "--no-progress", *overrides]
-    tc, out_c = cli(tree, "run", "curate", "--input", str(shards), *common)
-    tf, out_f = cli(tree, "run", "features", *common)
-    return {"curate": tc, "features": tf, "records": _count(out_c, "curate", "records"),
+    tc, cc, out_c = cli(tree, "run", "curate", "--input", str(shards), *common)
+    tf, cf, out_f = cli(tree, "run", "features", *common)
+    return {"curate": tc, "features": tf, "curate cpu": cc, "features cpu": cf,
+            "records": _count(out_c, "curate", "records"),
             "kept": _count(out_f, "features", "samples")}
 
 
 def run_data(tree: Path, shards: Path, art: Path, overrides: list[str], workers: int
              ) -> tuple[float, float]:
     """Wall of `run data` (fresh store) and the time of its shard-task phases."""
-    wall, out = cli(tree, "run", "data", "--input", str(shards), "--artifacts", str(art),
+    wall, _, out = cli(tree, "run", "data", "--input", str(shards), "--artifacts", str(art),
                     "--workers", str(workers), "--no-progress", *overrides, script=_SHARE)
     return wall, sum(float(x) for x in re.findall(r"^tasks ([\d.]+)$", out, re.M))
 
 
 def _report_tree(name: str, one: list[dict], many: list[dict], helps: list[float]) -> None:
     med = statistics.median
-    print(f"\n[{name}]")
-    print(f"{'pipelines --help':<44} {med(helps):8.2f} s   (target <= 1 s)")
-    c1 = med(x["curate"] for x in one)
-    print(f"{'run curate, 1 shard, --workers 1':<44} {c1:8.2f} s   (target <= 2.5 s)")
-    print(f"{'run features, 1 shard, --workers 1':<44} "
-          f"{med(x['features'] for x in one):8.2f} s")
+    print(f"\n[{name}]  wall s (CPU s)")
+    print(f"{'pipelines --help':<40} {med(helps):7.2f}          (target <= 1 s)")
+    for stage, target in (("curate", "   (target <= 2.5 s wall)"), ("features", "")):
+        print(f"{f'run {stage}, 1 shard, --workers 1':<40} {med(x[stage] for x in one):7.2f} "
+              f"({med(x[stage + ' cpu'] for x in one):6.2f}){target}")
     d_rec = many[0]["records"] - one[0]["records"]
     d_kept = many[0]["kept"] - one[0]["kept"]
-    rates = {
-        "curate records/s": [d_rec / (b["curate"] - a["curate"]) for a, b in zip(one, many)],
-        "features kept/s": [d_kept / (b["features"] - a["features"]) for a, b in zip(one, many)],
-        "curate + features kept/s": [
-            d_kept / (b["curate"] + b["features"] - a["curate"] - a["features"])
-            for a, b in zip(one, many)]}
     print(f"marginal, --workers 1 ({one[0]['records']} -> {many[0]['records']} records, "
-          f"{one[0]['kept']} -> {many[0]['kept']} kept)")
-    for label, values in rates.items():
-        print(f"  {label:<42} {med(values):8.0f}   (runs: "
-              f"{', '.join(f'{v:.0f}' for v in values)})")
+          f"{one[0]['kept']} -> {many[0]['kept']} kept): per wall s, per CPU s")
+    for label, n, stages in (("curate records/s", d_rec, ("curate",)),
+                             ("features kept/s", d_kept, ("features",)),
+                             ("curate + features kept/s", d_kept, ("curate", "features"))):
+        cols = []
+        for suffix in ("", " cpu"):
+            values = [n / sum(b[st + suffix] - a[st + suffix] for st in stages)
+                      for a, b in zip(one, many)]
+            cols.append(f"{med(values):6.0f} ({', '.join(f'{v:.0f}' for v in values)})")
+        print(f"  {label:<38} {cols[0]:<24} {cols[1]}")
     print("  target: curate + features >= 200 kept/s per worker (stretch 300)")
 
 
