@@ -4,8 +4,9 @@ For each worker count a LocalCluster is started first (the "running cluster"), t
 ``pipelines run curate`` and ``pipelines run features`` run against it with ``--scheduler``
 on a fresh artifact store (so the input digests are computed too, as Dask tasks). The
 driver's serial share is the wall time outside the parallel phases (the shard tasks and the
-digest tasks): planning, stat-ing inputs, fingerprints, committing partials, assembling and
-writing the artifact.
+digest tasks; the features store is assembled beside the shard tasks, so what of it happens
+while they run counts as parallel): planning, stat-ing inputs, fingerprints, committing
+partials, the rest of the assembly and writing the artifact.
 
     .venv/bin/python benchmarks/bench_scaleout.py [--scenarios 96] [--shards 8] [--repeat 2]
 """
