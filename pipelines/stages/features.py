@@ -107,6 +107,16 @@ def features_shard(task: FeatureTask, config: dict
     return arrays, rows, tally.reference
 
 
+def features_partial(task: FeatureTask, config: dict) -> tuple[bytes, bytes]:
+    """`features_shard` with its result as the two partial files (arrays as .npz, index rows
+    as Arrow IPC with the reference-path count in its metadata), made where the task runs:
+    the driver receives two compact buffers and only writes them (a Dask task)."""
+    arrays, rows, slow = features_shard(task, config)
+    table = pa.Table.from_pylist(rows)
+    return _npz_bytes(arrays), ipc_bytes(table.replace_schema_metadata(
+        {REFERENCE_KEY: str(slow).encode()}))
+
+
 def _kept_records(task: FeatureTask, wanted: dict[int, list[int]]) -> Iterator[RawRecord]:
     """The kept records of a shard, in record order: a local shard is read only at their
     byte offsets (each CRC-checked); an object is streamed whole, the others skipped."""
@@ -268,14 +278,12 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     keys = [f"{i:06d}" for i in range(len(tasks))]
 
     def build(writer: ArtifactWriter) -> dict:
-        def commit(key: str, result) -> int:
-            arrays, rows, slow = result
-            writer.write_partial_bytes(f"{key}.npz", _npz_bytes(arrays))
-            table = pa.Table.from_pylist(rows)
-            writer.write_partial_bytes(f"{key}.rows", ipc_bytes(table.replace_schema_metadata(
-                {REFERENCE_KEY: str(slow).encode()})))
+        def commit(key: str, result: tuple[bytes, bytes]) -> int:
+            npz, rows = result
+            writer.write_partial_bytes(f"{key}.npz", npz)
+            writer.write_partial_bytes(f"{key}.rows", rows)  # last: marks the shard done
             assembly.committed(key)
-            return len(rows)
+            return read_ipc(rows).num_rows  # zero-copy: only the footer is parsed
 
         def done(key: str) -> bool:
             return writer.has_partial(f"{key}.rows")
@@ -283,7 +291,7 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
         # The store is written beside the tasks, shard after shard as they are committed.
         with Assembly(lambda wait: _write_store(writer, tasks, keys, cfg, wait),
                       done) as assembly:
-            run_tasks(STAGE, features_shard, tasks, keys, done, commit, ctx.execution,
+            run_tasks(STAGE, features_partial, tasks, keys, done, commit, ctx.execution,
                       config=config)
         index, slow = assembly.result()
         pq.write_table(index.to_arrow(), writer.out_dir / INDEX_FILE, compression="zstd")
@@ -305,5 +313,5 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
 
 
-__all__ = ["FeatureTask", "INDEX_FILE", "STAGE", "STORE", "check_config", "features_shard",
-           "run"]
+__all__ = ["FeatureTask", "INDEX_FILE", "STAGE", "STORE", "check_config", "features_partial",
+           "features_shard", "run"]
