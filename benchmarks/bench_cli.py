@@ -1,7 +1,7 @@
 """End to end through the command line, on real-size records: what a user of `pipelines` gets.
 
     .venv/bin/python benchmarks/bench_cli.py [--records real|synthetic] [--per-shard 150]
-        [--shards 4] [--repeats 3] [--tree PATH] [--skip-scaling]
+        [--shards 4] [--repeats 3] [--tree PATH] [--skip-scaling | --only-scaling]
 
 Every number is the wall time (and the CPU time of its processes, which a busy machine
 perturbs less) of `python -m pipelines.cli ...` subprocesses on a fresh artifact
@@ -159,6 +159,7 @@ def main() -> None:
                     help="a checkout whose CLI is run (default: this one); give two (e.g. a "
                          "base worktree and this one) to interleave their runs")
     ap.add_argument("--skip-scaling", action="store_true", help="leave out `run data` 1 -> 2")
+    ap.add_argument("--only-scaling", action="store_true", help="only `run data` 1 -> 2")
     args = ap.parse_args()
     trees = [t.resolve() for t in args.tree] or [REPO]
     med = statistics.median
@@ -178,12 +179,12 @@ def main() -> None:
         helps = {t: [] for t in trees}
         one = {t: [] for t in trees}
         many = {t: [] for t in trees}
-        for r in range(args.repeats):
+        for r in range(0 if args.only_scaling else args.repeats):
             for i, tree in enumerate(trees):
                 helps[tree].append(cli(tree, "--help")[0])
                 one[tree].append(curate_features(tree, small, work / f"a1-{i}-{r}", overrides))
                 many[tree].append(curate_features(tree, large, work / f"aN-{i}-{r}", overrides))
-        for tree in trees:
+        for tree in trees if not args.only_scaling else ():
             _report_tree(str(tree), one[tree], many[tree], helps[tree])
         if args.skip_scaling:
             return
