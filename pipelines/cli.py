@@ -112,6 +112,13 @@ def _parser() -> argparse.ArgumentParser:
     export.add_argument("--method-link", default="")
     export.add_argument("--artifacts", default=None)
     export.add_argument("--config", default=None)
+    report = sub.add_parser("report", help="one self-contained HTML page of a chain")
+    report.add_argument("ref", nargs="?", default=None,
+                        help="STAGE or STAGE@FINGERPRINT: the chain behind it (default: the "
+                             "newest chain)")
+    report.add_argument("--out", default="report", help="folder for index.html")
+    report.add_argument("--artifacts", default=None)
+    report.add_argument("--config", default=None)
     for name, text in (("ls", "list artifacts"), ("show", "show a manifest and its lineage"),
                        ("verify", "check artifact files against their manifests")):
         p = sub.add_parser(name, help=text)
@@ -367,10 +374,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
                     workers=args.workers, scale=args.scale, steps=args.steps)
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from pipelines.report import write_report
+
+    store = _store(args, load_config(args.config))
+    path = write_report(store, Path(args.out), args.ref)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
+    return 0
+
+
 COMMANDS = {"run": cmd_run, "ls": cmd_ls, "show": cmd_show, "verify": cmd_verify,
             "synth": cmd_synth, "demo": cmd_demo, "plot": cmd_plot,
             "export-predictions": cmd_export, "push": cmd_push, "pull": cmd_pull,
-            "select": cmd_select}
+            "select": cmd_select, "report": cmd_report}
 
 
 class _StderrHandler(logging.StreamHandler):

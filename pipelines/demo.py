@@ -121,4 +121,9 @@ def run_demo(out: Path, scenarios: int = DEMO_SCENARIOS, workers: int = 2, scale
     print("\nsummary")
     for line in _summary(ctx, manifests, figures):
         print(line)
+    from pipelines.report import write_report
+
+    page = write_report(ctx.store, out / "report", manifests["evaluate"].ref)
+    print(f"\nreport    {page} ({page.stat().st_size / 1e6:.2f} MB; open it in a browser, "
+          f"it needs no server)")
     return 0
