@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from pipelines.artifacts import ArtifactStore
+from pipelines.artifacts import ArtifactStore, fingerprint
 from pipelines.cli import main
 from pipelines.report import DEMO_PAGE_LIMIT_BYTES, PAGE_NAME
 from pipelines.report.chain import ORDER, reproduce, resolve_chain
@@ -158,6 +158,43 @@ def test_a_chain_with_missing_stages_names_them(chain, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("pipelines: error: no committed artifact matches pca@ffff")
     assert "\n" not in err
+
+
+def test_new_experiments_metrics_and_figures_appear_without_a_code_change(chain, tmp_path):
+    """What a later issue adds to the evaluate artifact (an experiment, a metric column, a
+    figure, a table) is on the page: it renders what the artifact holds."""
+    root = tmp_path / "art"
+    shutil.copytree(chain, root)
+    store = ArtifactStore(root)
+    ev = store.latest("evaluate")
+    src = store.path("evaluate", ev.fingerprint)
+    summary = json.loads((src / "summary.json").read_text())
+    route = summary["experiments"]["main"][-1]
+    for k in (6, 3):
+        summary["runs"][f"{route}|{k}"]["collision_rate"] = 0.5
+        summary["runs"][f"{route}|guided|{k}"] = {**summary["runs"][f"{route}|{k}"],
+                                                 "goal": "route (guided)",
+                                                 "collision_rate": 0.125 + k}
+    summary["experiments"]["guidance"] = [route, f"{route}|guided"]
+    config = {**ev.config, "experiment": "guidance"}
+    with store.writer("evaluate", fingerprint("evaluate", ev.schema_version, config,
+                                              ev.inputs)) as w:
+        for f in ev.files:
+            shutil.copy(src / f, w.out_dir / f)
+        (w.out_dir / "summary.json").write_text(json.dumps(summary))
+        shutil.copy(src / "fanout.png", w.out_dir / "guidance_tradeoff.png")
+        (w.out_dir / "guidance.json").write_text(json.dumps(
+            {"weights": [{"w": 0.0, "collision_rate": 0.5}, {"w": 1.0, "collision_rate": 0.25}]}))
+        new = w.commit(schema_version=ev.schema_version, config=config, inputs=ev.inputs,
+                       counts=ev.counts, wall_time_s=1.0)
+    assert _run("report", "--artifacts", root, "--out", tmp_path / "page", new.ref) == 0
+    html = (tmp_path / "page" / PAGE_NAME).read_text()
+    table = html.split('id="exp-guidance"', 1)[1].split("</table>", 1)[0]
+    assert "<th>collision_rate</th>" in table and "route (guided)" in table
+    assert ">6.125<" in table and ">3.125<" in table and ">0.500<" in table
+    assert 'alt="guidance_tradeoff.png"' in html
+    weights = html.split('id="summary-weights"', 1)[1].split("</table>", 1)[0]
+    assert "<th>collision_rate</th>" in weights and ">0.250<" in weights
 
 
 # --- in a real browser -------------------------------------------------------------------

@@ -18,7 +18,8 @@ BUILD_HINT = {
     "stats": "pipelines run stats",
     "pca": "pipelines run pca",
     "latents": "pipelines run latents",
-    "train": "pipelines run all --input SHARDS (trains the three models evaluate needs)",
+    "train": "pipelines run train (and with --set train.goal=endpoint, --set "
+             "train.model=bc_mlp: the three models evaluate needs)",
     "evaluate": "pipelines run evaluate",
 }
 

@@ -339,10 +339,16 @@ def _metric_columns(rows: list[dict[str, Any]]) -> list[str]:
 def experiment_table(name: str, keys: list[str], runs: dict[str, dict[str, Any]]) -> str:
     """Every run of an experiment at every K, every metric summary.json holds (new metric
     columns appear without a change here)."""
-    ks = sorted({int(k.rsplit("|", 1)[1]) for k in runs if k.rsplit("|", 1)[0] in keys},
-                reverse=True)
-    full = [f"{key}|{k}" for k in ks for key in keys if f"{key}|{k}" in runs]
-    rows = [runs[f] for f in full]
+    found = []  # (full run key, row): "key|K" per K, or the key itself
+    for i, key in enumerate(keys):
+        for full, row in runs.items():
+            if full == key or (full.startswith(f"{key}|")
+                               and full.count("|") == key.count("|") + 1):
+                k = row.get("k")
+                found.append(((-k if isinstance(k, (int, float)) else 0, i), full, row))
+    found.sort(key=lambda x: x[0])
+    full = [f for _, f, _ in found]
+    rows = [r for _, _, r in found]
     cols = _metric_columns(rows)
     ident = [c for c in IDENTITY if any(c in r for r in rows)]
     return table([*ident, *cols], [[r.get(c) for c in (*ident, *cols)] for r in rows],
@@ -428,8 +434,12 @@ def evaluation(ctx: Context, m: Manifest) -> str:
     others = _parquet_tables(ctx, m, skip=("results.parquet",))
     if others:
         parts.append("<h3>Other tables of this artifact</h3>" + others)
-    if "tables.md" in m.files:
-        parts.append(details("tables.md", code((root / "tables.md").read_text())))
+    for f in sorted(m.files):
+        if f.endswith(".json") and f != "summary.json":
+            value = json.loads((root / f).read_text())
+            parts.append(_json_tables(value if isinstance(value, dict) else {f: value}))
+        elif f.endswith(".md"):
+            parts.append(details(f, code((root / f).read_text())))
     return _section("evaluate", "Evaluation", "".join(parts))
 
 
