@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 TORCH_VERSION ?= 2.13.0
 
-.PHONY: demo test install proto bench clean
+.PHONY: demo report test install proto bench clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,6 +19,10 @@ install: $(VENV)/.installed
 
 demo: install
 	$(VENV)/bin/pipelines demo --out demo_out
+
+# The demo chain's HTML page again (pipelines report), e.g. after another evaluation.
+report: install
+	$(VENV)/bin/pipelines report --artifacts demo_out/artifacts --out demo_out/report
 
 test: install
 	$(PY) -m pytest -q

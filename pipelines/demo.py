@@ -121,9 +121,12 @@ def run_demo(out: Path, scenarios: int = DEMO_SCENARIOS, workers: int = 2, scale
     print("\nsummary")
     for line in _summary(ctx, manifests, figures):
         print(line)
-    from pipelines.report import write_report
+    from pipelines.report import DEMO_PAGE_LIMIT_BYTES, write_report
 
     page = write_report(ctx.store, out / "report", manifests["evaluate"].ref)
-    print(f"\nreport    {page} ({page.stat().st_size / 1e6:.2f} MB; open it in a browser, "
-          f"it needs no server)")
+    size = page.stat().st_size
+    print(f"\nreport    {page} ({size / 1e6:.2f} MB; open it in a browser, it needs no server)")
+    if size > DEMO_PAGE_LIMIT_BYTES:
+        print(f"          warning: above the stated {DEMO_PAGE_LIMIT_BYTES / 1e6:.0f} MB of the "
+              f"demo's page")
     return 0

@@ -34,9 +34,12 @@ def _figure(width: float, height: float) -> Figure:
     return fig
 
 
-def to_uri(fig: Figure, dpi: int = DPI) -> str:
+def to_uri(fig: Figure, dpi: int = DPI, tight: bool = True) -> str:
+    """PNG data URI; ``tight=False`` keeps the figure's own margins (tight_layout costs
+    about as much as drawing)."""
     buf = io.BytesIO()
-    fig.tight_layout()
+    if tight:
+        fig.tight_layout()
     fig.savefig(buf, format="png", dpi=dpi)
     return data_uri(buf.getvalue())
 
@@ -111,4 +114,5 @@ def sample_figure(sample: Mapping[str, np.ndarray], title: str) -> str:
     if legend is not None:
         legend.remove()  # one legend for the whole gallery, in the page
     ax.title.set_fontsize(8)
-    return to_uri(fig, dpi=72)
+    fig.subplots_adjust(left=0.13, right=0.97, bottom=0.1, top=0.9)
+    return to_uri(fig, dpi=72, tight=False)
