@@ -197,6 +197,28 @@ def test_new_experiments_metrics_and_figures_appear_without_a_code_change(chain,
     assert "<th>collision_rate</th>" in weights and ">0.250<" in weights
 
 
+def test_a_model_trained_on_a_selection_is_reproduced_with_it(chain, tmp_path, capsys):
+    from pipelines.selection import select_where
+
+    root = tmp_path / "art"
+    shutil.copytree(chain, root)
+    store = ArtifactStore(root)
+    sel, _ = select_where(store, store.latest("features"), "ego_speed_mps > 1")
+    assert _run("run", "train", "--artifacts", root, *TRAIN,
+                "--set", f"train.selection={sel.ref}") == 0
+    model = store.latest("train")
+    assert model.inputs["selection"] == sel.fingerprint
+    command, exact = reproduce(store, model)
+    assert exact and f"train.selection={sel.ref}" in command and "--from selection" not in command
+    capsys.readouterr()
+    assert main(shlex.split(command)[1:] + ["--no-progress"]) == 0
+    assert f"{model.ref}: cache hit" in capsys.readouterr().out
+    assert _run("report", "--artifacts", root, "--out", tmp_path / "page", model.ref) == 0
+    html = (tmp_path / "page" / PAGE_NAME).read_text()
+    assert 'id="sec-selection"' in html and sel.ref in html
+    assert "Missing stages in this chain: <b>evaluate</b>" in html   # selection is optional
+
+
 # --- in a real browser -------------------------------------------------------------------
 
 def _chromium() -> str:

@@ -27,7 +27,7 @@ from pathlib import Path
 from pipelines.artifacts import ArtifactStore
 from pipelines.artifacts.fsutil import atomic_write_bytes
 from pipelines.report import sections
-from pipelines.report.chain import ORDER, Chain, resolve_chain
+from pipelines.report.chain import Chain, resolve_chain
 from pipelines.report.html import escape, page
 from pipelines.report.lineage import lineage_svg
 
@@ -78,7 +78,7 @@ def render_report(store: ArtifactStore, out_dir: Path, ref: str | None = None) -
     """The page's HTML for the chain behind ``ref`` (default: the newest chain)."""
     chain = resolve_chain(store, ref)
     ctx = sections.Context(chain, Path(out_dir))
-    stages = list(ORDER) + [s for s in chain.stages() if s not in ORDER]
+    stages = chain.display_order()
     body = [_overview(chain)] + [_stage_section(ctx, s) for s in stages]
     nav = [("sec-lineage", "lineage")] + [(f"sec-{s}", TITLES.get(s, s)) for s in stages]
     if "features" in chain.artifacts:

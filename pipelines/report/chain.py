@@ -11,6 +11,10 @@ from pipelines.artifacts import ArtifactStore, Manifest
 
 ORDER = ("curate", "features", "stats", "pca", "latents", "train", "evaluate")
 """The stages of a full chain, upstream first (train holds several models)."""
+OPTIONAL = {"selection": "train"}
+"""Stages a chain may hold, shown before the stage named (never reported missing)."""
+SET_INPUTS = ("selection",)
+"""Inputs chosen by a config value (`--set STAGE.selection=selection@FP`), not by --from."""
 
 BUILD_HINT = {
     "curate": "pipelines run curate --input SHARDS",
@@ -47,8 +51,15 @@ class Chain:
 
     def stages(self) -> list[str]:
         """Stages present, in chain order (stages this module does not know last)."""
-        known = [s for s in ORDER if s in self.artifacts]
-        return known + sorted(s for s in self.artifacts if s not in ORDER)
+        return [s for s in self.display_order() if s in self.artifacts]
+
+    def display_order(self) -> list[str]:
+        """ORDER with the optional stages present, then any other stage present."""
+        order = list(ORDER)
+        for stage, before in OPTIONAL.items():
+            if stage in self.artifacts:
+                order.insert(order.index(before), stage)
+        return order + sorted(s for s in self.artifacts if s not in order)
 
 
 def _newest_end(store: ArtifactStore) -> Manifest | None:
@@ -64,8 +75,8 @@ def _sibling_models(store: ArtifactStore, model: Manifest) -> list[Manifest]:
     """The newest train artifact per (model, goal) on the same latents with the same preset."""
     newest: dict[tuple[str, str], Manifest] = {}
     for m in store.list_stage("train"):
-        if (m.inputs.get("latents") == model.inputs.get("latents")
-                and m.config.get("preset") == model.config.get("preset")):
+        if all(m.inputs.get(k) == model.inputs.get(k) for k in ("latents", *SET_INPUTS)) \
+                and m.config.get("preset") == model.config.get("preset"):
             mc = m.config.get("model", {})
             newest[(mc.get("model", "?"), mc.get("goal", "?"))] = m
     return sorted(newest.values(), key=lambda m: (m.created_dt, m.fingerprint))
@@ -139,8 +150,10 @@ def reproduce(store: ArtifactStore, m: Manifest) -> tuple[str, bool]:
     if m.stage == "curate":
         parts += ["--input", str(m.extra.get("input_root", "SHARDS"))]
     refs = m.input_refs()
-    parts += [x for key, fp in sorted(refs.items()) if "." not in key
+    parts += [x for key, fp in sorted(refs.items()) if "." not in key and key not in SET_INPUTS
               for x in ("--from", f"{key}@{fp}")]
+    chosen = [f"{m.stage}.{key}={key}@{fp}" for key, fp in sorted(refs.items())
+              if key in SET_INPUTS]
     if m.stage == "train":
         sets = _train_overrides(m.config, defaults["train"])
     elif m.stage in defaults:
@@ -154,6 +167,7 @@ def reproduce(store: ArtifactStore, m: Manifest) -> tuple[str, bool]:
                 presets.add(store.load_manifest("train", fp).config.get("preset"))
         if len(presets) == 1 and (p := presets.pop()) != defaults["train"]["preset"]:
             sets.append(f"train.preset={p}")
+    sets += chosen
     parts += [x for s in sets for x in ("--set", s)]
     try:
         resolved = load_config(None, sets)
@@ -162,7 +176,9 @@ def reproduce(store: ArtifactStore, m: Manifest) -> tuple[str, bool]:
 
             exact = resolve_config(resolved["train"]) == m.config
         else:
-            exact = resolved.get(m.stage) == m.config
+            section = {k: v for k, v in resolved.get(m.stage, {}).items()
+                       if k in m.config or k not in SET_INPUTS}  # evaluate keeps it as an input
+            exact = section == m.config
     except (ConfigError, KeyError, TypeError, ValueError):  # an older artifact's keys
         exact = False
     return shlex.join(parts), exact

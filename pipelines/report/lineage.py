@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from html import escape
 
-from pipelines.report.chain import ORDER, Chain
+from pipelines.report.chain import Chain
 
 COL_W, NODE_W, NODE_H, GAP_Y, PAD, HEAD = 168, 144, 46, 16, 12, 40
 
@@ -60,7 +60,7 @@ def lineage_svg(chain: Chain) -> str:
     shards = chain.one("curate")
     n_shards = len(shards.inputs.get("shards", [])) if shards else 0
     columns.append([("shards", "shards", f"{n_shards} files" if shards else "?", None, False)])
-    stages = list(ORDER) + [s for s in chain.stages() if s not in ORDER]
+    stages = chain.display_order()
     for stage in stages:
         ms = chain.artifacts.get(stage, [])
         if not ms:

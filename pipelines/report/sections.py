@@ -185,7 +185,9 @@ def sample_store(ctx: Context, m: Manifest) -> str:
                 '.collect()\ndf.group_by("split").agg(pl.col("num_parked").sum() / '
                 'pl.col("num_agents").sum()).collect()')),
             f"<p>Arrays: {link(ctx.href(m, 'samples.zarr'), 'samples.zarr/')} (Zarr v3, one "
-            "group per split; read with <code>features.dataset.load_split</code>).</p>"]
+            "group per split; read with <code>features.dataset.load_split</code>).</p>",
+            *[details(f"dataset card ({f})", code(ctx.path(m, f).read_text()))
+              for f in sorted(m.files) if f.endswith(".md")]]
     return _section("features", "The sample store", "".join(body)) + gallery(ctx, m, index)
 
 
