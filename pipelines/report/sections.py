@@ -89,7 +89,9 @@ def _snippet(path: Path, expr: str) -> str:
 
 def curation(ctx: Context, m: Manifest) -> str:
     path = ctx.path(m, "curation.parquet")
-    report = pl.read_parquet(path)
+    report = pl.read_parquet(path).with_columns(  # every "corrupt: <cause>" in one column
+        pl.when(pl.col("reject_reason").str.starts_with("corrupt"))
+        .then(pl.lit("corrupt")).otherwise(pl.col("reject_reason")).alias("reject_reason"))
     reasons = sorted(r for r in report["reject_reason"].drop_nulls().unique().to_list())
     splits = sorted(report["split"].unique().to_list(), key=_split_key)
     by = report.group_by("split").agg(
