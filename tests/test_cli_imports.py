@@ -49,3 +49,15 @@ def test_data_stages_on_one_worker_import_no_torch_and_start_no_cluster(tmp_path
         f"{str(art)!r}, '--workers', '1', '--no-progress']) for stage in ('curate', 'features')]\n")
     assert out == {"heavy": [], "result": [0, 0]}
     assert len(list(art.glob("features/*/manifest.json"))) == 1
+
+
+def test_a_single_shard_starts_no_cluster_whatever_the_workers(tmp_path):
+    generate_shards(tmp_path / "in" / "training",
+                    SyntheticConfig(num_scenarios=6, num_shards=1, seed=4))
+    out = _modules_after(
+        "import contextlib, io\n"
+        "from pipelines.cli import main\n"
+        "with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):\n"
+        f"    result = main(['run', 'curate', '--input', {str(tmp_path / 'in')!r}, "
+        f"'--artifacts', {str(tmp_path / 'art')!r}, '--workers', '2', '--no-progress'])\n")
+    assert out == {"heavy": [], "result": 0}
