@@ -14,6 +14,7 @@ from typing import Any
 MODELS = ("diffusion", "bc_mlp")
 GOALS = ("route", "endpoint", "none")
 PREDICTIONS = ("epsilon", "v", "x0")
+PRECISIONS = ("auto", "fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -117,9 +118,10 @@ class TrainConfig:
         val_samples: validation samples in the fixed validation set (0 = the whole split).
         log_every: steps between metric lines.
         seed: model initialisation, data order, noise, dropout.
-        precision: "fp32", or "bf16" (forward and loss under torch.autocast with bfloat16:
-            about 2x faster on CPUs with AMX / AVX512-BF16 and on recent GPUs; slower where
-            bfloat16 is emulated).
+        precision: "auto" (bf16 on a CUDA device that supports it, else fp32), "fp32", or
+            "bf16" (forward and loss under torch.autocast with bfloat16: about 2x faster on
+            CPUs with AMX / AVX512-BF16 and on recent GPUs; slower where bfloat16 is
+            emulated).
         ema_decay: decay of the exponential moving average of the weights (0 = no EMA);
             warmed up as min(ema_decay, (1 + n) / (10 + n)) after n updates. With EMA the
             validation loss, best.pt and every inference use the averaged weights.
@@ -139,13 +141,13 @@ class TrainConfig:
     val_samples: int = 2048
     log_every: int = 100
     seed: int = 0
-    precision: str = "fp32"
+    precision: str = "auto"
     ema_decay: float = 0.0
     noise_draws: int = 1
 
     def __post_init__(self) -> None:
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.noise_draws < 1:

@@ -1,27 +1,33 @@
 """Training data from the sample store and the latents: a chunk-aware, step-addressable batch
-source.
+source, and the input pipeline that turns a step into this process's tensors.
 
 The order of an epoch is a function of (seed, epoch) only: the store's chunks are permuted,
 taken `buffer_chunks` at a time, and the selected rows of each group are shuffled. Batch
 `step` is therefore known without replaying earlier steps, which makes a resumed run read
-exactly the batches of an uninterrupted one.
+exactly the batches of an uninterrupted one, and lets every torch.distributed rank take its
+contiguous slice of the same global batch (:class:`InputPipeline`).
 
-Memory: the small per-sample arrays (ego history, agents, goals, future, latents; about
-2.2 KB per sample with 16 agents) are held in memory for the whole split, about 0.5 GB for
-WOMD's ~230k training samples. The map (43.5 KB per sample at 64 polylines x 10 points, 10 GB
-for WOMD) is held in memory when the split's map fits `memory_limit_bytes`, else streamed:
-only the chunks of the current and the next group are in memory (2 x buffer_chunks chunks,
-each at most 4 MiB).
+Memory: the small per-sample arrays (ego history, agents, goals, future, latents, the map's
+validity mask; about 2.2 KB per sample with 16 agents) are held in memory for the whole
+split, about 0.5 GB for WOMD's ~230k training samples. The map (43.5 KB per sample at 64
+polylines x 10 points, 10 GB for WOMD) is held in memory when the split's map fits
+`memory_limit_bytes` (the train stage: a share of the available memory, divided by the
+processes of the node: :func:`map_memory_budget`), else streamed: only the chunks of the
+current and the next group are in memory (2 x buffer_chunks chunks, each at most 4 MiB).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+import torch
 import zarr
+from torch import Tensor
 
-from models.inputs import SCENE_ARRAYS
+from models.config import ModelConfig
+from models.draws import shard_slices
+from models.inputs import SCENE_ARRAYS, scene_batch
 
 SMALL_ARRAYS = tuple(n for n in SCENE_ARRAYS if n not in ("map", "map_valid")) + (
     "future", "future_valid")
@@ -38,6 +44,8 @@ class SplitData:
         map_group: the Zarr group the map is read from.
         map_in_memory: (map (n, P, K, 17), map_valid (n, P)) when held in memory, else None.
         num_map_polylines: polylines read (the P nearest; 0 = all).
+        map_valid: (n, P) bool, always in memory (every rank needs the global batch's
+            used map slots).
     """
 
     small: dict[str, np.ndarray]
@@ -46,6 +54,7 @@ class SplitData:
     map_group: zarr.Group
     map_in_memory: tuple[np.ndarray, np.ndarray] | None
     num_map_polylines: int
+    map_valid: np.ndarray
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -55,20 +64,33 @@ class SplitData:
         return int(self.map_group["map"].chunks[0])
 
 
+DEFAULT_MAP_MEMORY_SHARE = 0.5
+
+
+def map_memory_budget(share: float = DEFAULT_MAP_MEMORY_SHARE, processes: int = 1) -> int:
+    """Bytes of map one process may hold in memory: `share` of the memory available now
+    (psutil), divided by the training processes of this machine."""
+    import psutil
+    return int(share * psutil.virtual_memory().available / max(1, processes))
+
+
 def load_split_data(group: zarr.Group, z_norm: np.ndarray, select: np.ndarray,
-                    num_map_polylines: int = 0, memory_limit_bytes: int = 4 << 30
+                    num_map_polylines: int = 0, memory_limit_bytes: int | None = None
                     ) -> SplitData:
-    """The rows where `select` (N,) is true of a store split, with their latents (N, 16)."""
+    """The rows where `select` (N,) is true of a store split, with their latents (N, 16).
+    The map is held in memory when it fits `memory_limit_bytes` (None: map_memory_budget())."""
     rows = np.flatnonzero(select)
     small = {n: np.asarray(group[n][...])[rows] for n in SMALL_ARRAYS}
     m = group["map"]
     p = num_map_polylines or m.shape[1]
     nbytes = len(rows) * p * int(np.prod(m.shape[2:])) * m.dtype.itemsize
+    limit = map_memory_budget() if memory_limit_bytes is None else memory_limit_bytes
+    map_valid = gather_rows(group["map_valid"], rows, p)
     in_memory = None
-    if nbytes <= memory_limit_bytes:
-        in_memory = (gather_rows(m, rows, p), gather_rows(group["map_valid"], rows, p))
+    if nbytes <= limit:
+        in_memory = (gather_rows(m, rows, p), map_valid)
     return SplitData(small, np.asarray(z_norm, np.float32)[rows], rows, group, in_memory,
-                     num_map_polylines)
+                     num_map_polylines, map_valid)
 
 
 def gather_rows(array: zarr.Array, rows: np.ndarray, p: int) -> np.ndarray:
@@ -126,32 +148,41 @@ class BatchOrder:
 
 
 class MapReader:
-    """map / map_valid for positions of a SplitData, from memory or by whole chunks."""
+    """map / map_valid for positions of a SplitData, from memory or by whole chunks (the
+    `cache_chunks` most recently decoded ones are kept)."""
 
     def __init__(self, data: SplitData, cache_chunks: int = 128) -> None:
         self.data = data
         self.cache_chunks = cache_chunks
-        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._cache: dict[int, np.ndarray] = {}
 
-    def _chunk(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+    def _chunk(self, c: int) -> np.ndarray:
         if c not in self._cache:
             if len(self._cache) >= self.cache_chunks:
                 self._cache.pop(next(iter(self._cache)))
             g, cl = self.data.map_group, self.data.map_chunk_rows
             p = self.data.num_map_polylines or g["map"].shape[1]
-            self._cache[c] = (np.asarray(g["map"][c * cl:(c + 1) * cl, :p]),
-                              np.asarray(g["map_valid"][c * cl:(c + 1) * cl, :p]))
+            self._cache[c] = np.asarray(g["map"][c * cl:(c + 1) * cl, :p])
         return self._cache[c]
 
-    def read(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def read(self, positions: np.ndarray, polylines: int | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """(map (b, P', K, C), map_valid (b, P')) of `positions`; P' = `polylines` (None: all
+        read). Streamed positions are gathered chunk by chunk (vectorised per chunk)."""
+        p = self.data.map_valid.shape[1] if polylines is None else polylines
+        valid = self.data.map_valid[positions, :p]
         if self.data.map_in_memory is not None:
-            m, v = self.data.map_in_memory
-            return m[positions], v[positions]
+            return self.data.map_in_memory[0][positions, :p], valid
         rows = self.data.rows[positions]
         cl = self.data.map_chunk_rows
-        out = [self._chunk(int(r // cl)) for r in rows]
-        return (np.stack([o[0][r % cl] for o, r in zip(out, rows)]),
-                np.stack([o[1][r % cl] for o, r in zip(out, rows)]))
+        chunks = rows // cl
+        first = self._chunk(int(chunks[0])) if len(rows) else None
+        out = np.empty((len(rows), p, *self.data.map_group["map"].shape[2:]),
+                       first.dtype if first is not None else np.float32)
+        for c in np.unique(chunks):
+            sel = np.flatnonzero(chunks == c)
+            out[sel] = self._chunk(int(c))[rows[sel] - c * cl, :p]
+        return out, valid
 
 
 def batch_arrays(data: SplitData, positions: np.ndarray, reader: MapReader
@@ -161,3 +192,79 @@ def batch_arrays(data: SplitData, positions: np.ndarray, reader: MapReader
     out["map"], out["map_valid"] = reader.read(positions)
     out["z_norm"] = data.z[positions]
     return out
+
+
+def used_slots(valid: np.ndarray) -> int:
+    """1 + the last entity slot any row of valid (b, E) uses (at least 1)."""
+    used = np.flatnonzero(valid.any(axis=0))
+    return int(used[-1]) + 1 if len(used) else 1
+
+
+@dataclass(frozen=True)
+class StepBatch:
+    """This process's rows [lo, hi) of step `step`'s global batch of `total` rows.
+
+    scene: the scene batch (models.inputs), its agent and map slots trimmed to those the
+    global batch uses; target: z_norm (b, 16), future (b, 80, 2), future_valid (b, 80);
+    weight: multiplies this process's loss so that the mean over the processes (what DDP's
+    gradient average computes) is the global batch's loss.
+    """
+
+    step: int
+    lo: int
+    hi: int
+    total: int
+    scene: dict[str, Tensor]
+    target: dict[str, Tensor]
+    weight: float
+
+    def to(self, device: torch.device) -> StepBatch:
+        """On `device` (non-blocking copies: the tensors are pinned when bound for CUDA)."""
+        def move(d: dict[str, Tensor]) -> dict[str, Tensor]:
+            return {k: v.to(device, non_blocking=True) for k, v in d.items()}
+        return replace(self, scene=move(self.scene), target=move(self.target))
+
+
+class InputPipeline:
+    """Step -> this rank's StepBatch of the seeded global batch (BatchOrder), on the host.
+
+    Thread-safe for one consumer thread at a time (the prefetch thread)."""
+
+    def __init__(self, data: SplitData, order: BatchOrder, config: ModelConfig,
+                 rank: int = 0, world_size: int = 1, pin_memory: bool = False) -> None:
+        self.data, self.order, self.cfg = data, order, config
+        self.rank, self.world_size, self.pin = rank, world_size, pin_memory
+        self.reader = MapReader(data)
+        self.slices = shard_slices(order.batch_size, world_size)
+        if self.slices[rank][0] == self.slices[rank][1]:
+            raise ValueError(f"batch size {order.batch_size} is smaller than the "
+                             f"{world_size} processes: rank {rank} would get no samples")
+
+    def host_batch(self, step: int) -> StepBatch:
+        pos = self.order.batch(step)
+        lo, hi = self.slices[self.rank]
+        mine = pos[lo:hi]
+        p = self.cfg.num_map_polylines or self.data.map_valid.shape[1]
+        n_agents = used_slots(self.data.small["agents_valid"][pos])
+        n_map = used_slots(self.data.map_valid[pos, :p])
+        arrays = {n: a[mine] for n, a in self.data.small.items()}
+        arrays["agents"] = arrays["agents"][:, :n_agents]
+        arrays["agents_valid"] = arrays["agents_valid"][:, :n_agents]
+        arrays["map"], arrays["map_valid"] = self.reader.read(mine, n_map)
+        scene = scene_batch(arrays, slice(None), self.cfg.goal)
+        target = {"z_norm": torch.from_numpy(self.data.z[mine]),
+                  "future": torch.from_numpy(arrays["future"]),
+                  "future_valid": torch.from_numpy(arrays["future_valid"])}
+        if self.pin:
+            scene = {k: v.pin_memory() for k, v in scene.items()}
+            target = {k: v.pin_memory() for k, v in target.items()}
+        return StepBatch(step, lo, hi, len(pos), scene, target, self._weight(pos, mine))
+
+    def _weight(self, pos: np.ndarray, mine: np.ndarray) -> float:
+        w = self.world_size
+        if self.cfg.model == "bc_mlp":   # its loss is a mean over the valid future steps
+            fv = self.data.small["future_valid"]
+            total = int(fv[pos].sum())
+            if total > 0:
+                return w * max(int(fv[mine].sum()), 1) / total
+        return w * len(mine) / len(pos)

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from models.config import ModelConfig
+from models.draws import current_shard
 from models.inputs import NORMALISED
 from models.transformer import TransformerEncoder
 
@@ -36,7 +37,11 @@ path); zero: the goal embedding set to zero (the paper's no-goal ablation)."""
 def _trim(valid: Tensor, values: Tensor) -> tuple[Tensor, Tensor]:
     """Drop the trailing entity slots that no sample of the batch uses: they are masked out
     of attention anyway, so the output is unchanged and the transformer runs on fewer
-    tokens (entities are stored nearest first, padding last). valid (B, E), values (B, E, ...)."""
+    tokens (entities are stored nearest first, padding last). valid (B, E), values (B, E, ...).
+    Within a models.draws.BatchShard nothing is dropped: the caller trimmed the slots over
+    the global batch, which every process of the step must see alike."""
+    if current_shard() is not None:
+        return valid, values
     used = valid.any(dim=0).nonzero()
     n = int(used.max()) + 1 if len(used) else 1
     return valid[:, :n], values[:, :n]

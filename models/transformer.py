@@ -12,6 +12,9 @@ from the Mersenne twister, which is slow; this encoder's forward + backward in t
 :func:`fast_dropout` draws 16 random bits per element (four per 64-bit draw) and drops an
 element when they are below round(p 2^16): the same distribution up to p's rounding to
 1/65536, from the same seeded torch generator, so runs stay reproducible and resumable.
+In training the masks come from the step's generator and are drawn for the whole global
+batch (models.draws.BatchShard), so that they do not depend on how the batch is split over
+processes.
 """
 
 from __future__ import annotations
@@ -21,6 +24,8 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from models.draws import current_shard
 
 _INT64_MIN, _INT64_MAX = -2 ** 63, 2 ** 63 - 1
 
@@ -45,10 +50,21 @@ def fast_dropout(x: Tensor, p: float, training: bool) -> Tensor:
     """Inverted dropout with probability p (as F.dropout), from 16-bit random draws."""
     if not training or p == 0.0:
         return x
-    n = x.numel()
-    words = torch.randint(_INT64_MIN, _INT64_MAX, ((n + 3) // 4,), dtype=torch.int64,
-                          device=x.device)
-    bits = words.view(torch.int16)[:n].view(x.shape)
+    shard = current_shard()
+    if shard is None:
+        n = x.numel()
+        words = torch.randint(_INT64_MIN, _INT64_MAX, ((n + 3) // 4,), dtype=torch.int64,
+                              device=x.device)
+        bits = words.view(torch.int16)[:n].view(x.shape)
+    else:  # the global batch's masks, this shard's rows (models.draws)
+        if x.shape[0] != shard.hi - shard.lo:
+            raise ValueError(f"dropout input has {x.shape[0]} rows, the batch shard "
+                             f"{shard.hi - shard.lo}")
+        shape = (shard.total, *x.shape[1:])
+        n = math.prod(shape)
+        words = torch.randint(_INT64_MIN, _INT64_MAX, ((n + 3) // 4,), dtype=torch.int64,
+                              device=x.device, generator=shard.generator)
+        bits = shard.rows(words.view(torch.int16)[:n].view(shape))
     drop = bits < int(round(p * 65536)) - 32768
     return _MaskScale.apply(x, drop, 1.0 / (1.0 - p))
 

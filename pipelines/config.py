@@ -27,7 +27,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from models.config import PREDICTIONS, PRESETS
+from models.config import PRECISIONS, PREDICTIONS, PRESETS
 
 DEFAULTS_RESOURCE = "pipeline.toml"
 
@@ -74,7 +74,10 @@ CONSTRAINTS: dict[str, dict[str, Any]] = {
     "train.batch_size": {"min": 0},
     "train.checkpoint_every": {"min": 0},
     "train.device": {"choices": ("auto", "cpu", "cuda")},
-    "train.precision": {"choices": ("fp32", "bf16")},
+    "train.precision": {"choices": PRECISIONS},
+    "train.prefetch": {"min": 0},
+    "train.map_memory_share": {"above": 0.0, "max": 1.0},
+    "train.dist_timeout_s": {"above": 0.0},
     "evaluate.experiment": {"choices": ("main", "sweep", "ablation", "all")},
     "evaluate.split": {"min_len": 1},
     "evaluate.train_preset": {"choices": ("train",) + PRESETS},

@@ -8,13 +8,20 @@ positions), validates on a fixed set of `validation` samples with fixed (t, nois
 Checkpoints go to the artifact's staging folder, so a killed run resumes from the latest
 one. The artifact holds `best.pt` (lowest validation loss), `last.pt` (the full final
 state), `metrics.jsonl`, `loss_curve.png` and, when tensorboard is installed, `tensorboard/`.
+
+Several processes: `torchrun --nproc-per-node N -m pipelines run train ...` (and torchrun's
+rendezvous options across machines). Every rank reads the artifacts; rank 0 alone takes the
+artifact's lock, writes checkpoints, metrics and the artifact, and tells the others (a
+broadcast) whether the artifact was a cache hit and when it is committed. The fingerprint
+does not depend on the number of processes (the global batch is train.batch_size whatever
+it is); the manifest's counts record world_size and backend.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +33,8 @@ from latent.codec import TrajectoryCodec
 from latent.torch_codec import TorchTrajectoryCodec
 from models.checkpoint import CheckpointError
 from models.config import ModelConfig, TrainConfig, preset
-from models.data import gather_rows, load_split_data
+from models import distributed
+from models.data import gather_rows, load_split_data, map_memory_budget
 from models.inputs import input_statistics
 from models.networks import InputShapes, build_model, parameter_count
 from models.train import BEST, LATEST, Trainer
@@ -70,7 +78,8 @@ def resolve_config(section: dict[str, Any]) -> dict[str, Any]:
     if train.val_every > train.steps:
         train = TrainConfig.from_dict({**train.to_dict(), "val_every": train.steps})
     return {"preset": section["preset"], "model": model.to_dict(), "train": train.to_dict(),
-            "complete_only": section["complete_only"], "device": section["device"]}
+            "complete_only": section["complete_only"], "device": section["device"],
+            "compile": section["compile"]}
 
 
 def run_variants(ctx: RunContext, variants: dict[str, dict[str, str]] | None = None
@@ -133,15 +142,17 @@ def _latents(ctx: RunContext, lat: Manifest, split: str) -> tuple[np.ndarray, np
 
 
 def load_data(ctx: RunContext, lat: Manifest, features: Manifest, split: str,
-              model: ModelConfig, complete_only: bool, keep: np.ndarray | None = None):
+              model: ModelConfig, complete_only: bool, keep: np.ndarray | None = None,
+              map_budget: int | None = None):
     """(SplitData, number excluded as incomplete) of one split; ``keep``: (N,) bool, the
-    samples of a selection (None: all)."""
+    samples of a selection (None: all); the map in memory when it fits `map_budget` bytes
+    (None: models.data.map_memory_budget())."""
     z, complete = _latents(ctx, lat, split)
     group = samples.open_split(ctx.store, features, split)
     select = complete if complete_only else np.ones(len(z), bool)
     keep = np.ones(len(z), bool) if keep is None else keep
     select = select & keep
-    data = load_split_data(group, z, select, model.num_map_polylines)
+    data = load_split_data(group, z, select, model.num_map_polylines, map_budget)
     return data, int(keep.sum() - select.sum())  # excluded among the kept samples
 
 
@@ -171,12 +182,38 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
                                "train.selection")
     if chosen is not None:
         inputs[selection.STAGE] = chosen[0].fingerprint
+    place, device = distributed.init(distributed.from_env(), _device(config["device"]),
+                                     section["dist_timeout_s"])
+    job = _Job(ctx, section, config, lat, features, pca, names, place, device,
+               None if chosen is None else chosen[1])
+    if not place.is_main:
+        return _follow(job, inputs)
+    started = []
 
     def build(writer: ArtifactWriter) -> dict:
-        return _train(ctx, writer, config, lat, features, pca, names,
-                      None if chosen is None else chosen[1])
+        started.append(True)
+        return _train(job, writer)
 
-    return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
+    manifest, hit = build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
+    if not started:      # a cache hit: nothing was trained, the other ranks return too
+        distributed.broadcast({"hit": manifest.fingerprint}, place)
+    else:
+        distributed.broadcast({"done": manifest.fingerprint}, place)
+    return manifest, hit
+
+
+@dataclass(frozen=True)
+class _Job:
+    ctx: RunContext
+    section: dict[str, Any]
+    config: dict[str, Any]
+    lat: Manifest
+    features: Manifest
+    pca: Manifest
+    names: list[str]
+    place: distributed.Dist
+    device: torch.device
+    rows: Any = None               # the selection's rows (None: every sample)
 
 
 def _keep(rows, split: str, features: Manifest, required: bool) -> np.ndarray | None:
@@ -193,52 +230,91 @@ def _keep(rows, split: str, features: Manifest, required: bool) -> np.ndarray | 
     return mask
 
 
-def _train(ctx: RunContext, writer: ArtifactWriter, config: dict, lat: Manifest,
-           features: Manifest, pca: Manifest, names: list[str], rows=None) -> dict:
+def _follow(job: _Job, inputs: dict[str, str]) -> tuple[Manifest, bool]:
+    """A rank other than 0: train beside rank 0 (writing nothing) unless it found the
+    artifact committed; return the artifact rank 0 committed."""
+    message = distributed.broadcast(None, job.place)
+    if "train" in message:
+        _fit(job, Path(message["train"]))
+        message = distributed.broadcast(None, job.place)
+    fp = message.get("hit") or message["done"]
+    return job.ctx.store.load_manifest(STAGE, fp), "hit" in message
+
+
+@dataclass
+class _Fitted:
+    trainer: Trainer
+    result: Any
+    mcfg: ModelConfig
+    n_params: int
+    train_samples: int
+    excluded: int
+    val_samples: int
+    val_excluded: int
+
+
+def _fit(job: _Job, ckpt_dir: Path, on_metrics=None) -> _Fitted:
+    """Load the data, build the model and train it (every rank)."""
+    ctx, config, place = job.ctx, job.config, job.place
     mcfg = ModelConfig.from_dict(config["model"])
     tcfg = TrainConfig.from_dict(config["train"])
-    device = _device(config["device"])
-    codec = TrajectoryCodec.load(ctx.store.path(pca_stage.STAGE, pca.fingerprint)
+    codec = TrajectoryCodec.load(ctx.store.path(pca_stage.STAGE, job.pca.fingerprint)
                                  / pca_stage.CODEC_DIR)
     if codec.n_components != mcfg.latent_dim:
-        raise StageError(f"{pca.ref} has {codec.n_components} components; the model expects "
-                         f"{mcfg.latent_dim}")
-    train, excluded = load_data(ctx, lat, features, TRAIN_SPLIT, mcfg, config["complete_only"],
-                                _keep(rows, TRAIN_SPLIT, features, True))
+        raise StageError(f"{job.pca.ref} has {codec.n_components} components; the model "
+                         f"expects {mcfg.latent_dim}")
+    budget = map_memory_budget(job.section["map_memory_share"], place.local_world_size)
+    train, excluded = load_data(ctx, job.lat, job.features, TRAIN_SPLIT, mcfg,
+                                config["complete_only"],
+                                _keep(job.rows, TRAIN_SPLIT, job.features, True), budget)
     if len(train) == 0:
-        raise StageError(f"{features.ref}: zero training samples ({excluded} excluded as "
+        raise StageError(f"{job.features.ref}: zero training samples ({excluded} excluded as "
                          f"incomplete futures; set train.complete_only = false to use them)")
-    val, val_excluded = (load_data(ctx, lat, features, VAL_SPLIT, mcfg, True,
-                                   _keep(rows, VAL_SPLIT, features, False))
-                         if VAL_SPLIT in names else (None, 0))
-    map_shape = samples.open_split(ctx.store, features, TRAIN_SPLIT)["map"].shape
+    val, val_excluded = (load_data(ctx, job.lat, job.features, VAL_SPLIT, mcfg, True,
+                                   _keep(job.rows, VAL_SPLIT, job.features, False), budget)
+                         if VAL_SPLIT in job.names and place.is_main else (None, 0))
+    map_shape = samples.open_split(ctx.store, job.features, TRAIN_SPLIT)["map"].shape
     shapes = InputShapes(map_points=int(map_shape[2]), map_channels=int(map_shape[3]))
     torch.manual_seed(tcfg.seed)
     model = build_model(mcfg, shapes, input_statistics(_stats_arrays(train), mcfg.goal,
                                                        mcfg.num_map_polylines),
                         (codec.isotropic.min, codec.isotropic.max), codec.metres_per_unit())
     n_params = parameter_count(model)
-    log.info("train: %s/%s, %s configuration, %d parameters, %d training samples "
-             "(%d excluded: incomplete future), %d validation samples, device %s",
-             mcfg.model, mcfg.goal, config["preset"], n_params, len(train), excluded,
-             0 if val is None else len(val), device)
+    if place.is_main:
+        log.info("train: %s/%s, %s configuration, %d parameters, %d training samples "
+                 "(%d excluded: incomplete future), %d validation samples, device %s, "
+                 "%d process(es)%s, map %s", mcfg.model, mcfg.goal, config["preset"],
+                 n_params, len(train), excluded, 0 if val is None else len(val), job.device,
+                 place.world_size, f" ({place.backend})" if place.enabled else "",
+                 "in memory" if train.map_in_memory is not None else "streamed")
+    lineage = {"features": job.features.fingerprint, "latents": job.lat.fingerprint,
+               "pca": job.pca.fingerprint}
+    trainer = Trainer(model, mcfg, tcfg, train, val, ckpt_dir,
+                      TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64), shapes,
+                      lineage, config["preset"], job.device, on_metrics, place=place,
+                      compile_model=config["compile"], prefetch=job.section["prefetch"])
+    try:
+        result = trainer.run()
+    except CheckpointError as e:
+        raise StageError(str(e)) from None
+    return _Fitted(trainer, result, mcfg, n_params, len(train), excluded,
+                   0 if val is None else len(val), val_excluded)
+
+
+def _train(job: _Job, writer: ArtifactWriter) -> dict:
+    """Rank 0: train (with the other ranks) into the staging folder, write the artifact."""
     ckpt_dir = writer.partial_path("checkpoints")
     metrics_path = writer.partial_path("metrics.jsonl")
     if not (ckpt_dir / LATEST).exists():
         metrics_path.unlink(missing_ok=True)
+    distributed.broadcast({"train": str(ckpt_dir)}, job.place)
 
     def on_metrics(record: dict) -> None:
         with open(metrics_path, "a") as f:
             f.write(json.dumps(record) + "\n")
 
-    lineage = {"features": features.fingerprint, "latents": lat.fingerprint,
-               "pca": pca.fingerprint}
-    trainer = Trainer(model, mcfg, tcfg, train, val, ckpt_dir, TorchTrajectoryCodec.from_codec(codec, dtype=torch.float64),
-                      shapes, lineage, config["preset"], device, on_metrics)
-    try:
-        result = trainer.run()
-    except CheckpointError as e:
-        raise StageError(str(e)) from None
+    fitted = _fit(job, ckpt_dir, on_metrics)
+    result, mcfg, config = fitted.result, fitted.mcfg, job.config
     out = writer.out_dir
     (out / BEST).write_bytes((ckpt_dir / BEST).read_bytes())
     (out / "last.pt").write_bytes((ckpt_dir / LATEST).read_bytes())
@@ -249,14 +325,18 @@ def _train(ctx: RunContext, writer: ArtifactWriter, config: dict, lat: Manifest,
     rates = [r["samples_per_s"] for r in result.history[1:]] or \
         [r["samples_per_s"] for r in result.history]
     last = result.history[-1] if result.history else {}
+    place = job.place
     return {"model": mcfg.model, "goal": mcfg.goal, "preset": config["preset"],
-            "parameters": n_params, "steps": result.step, "train_samples": len(train),
-            "excluded_incomplete": excluded, "val_samples": 0 if val is None else len(val),
-            "val_excluded_incomplete": val_excluded,
+            "parameters": fitted.n_params, "steps": result.step,
+            "train_samples": fitted.train_samples, "excluded_incomplete": fitted.excluded,
+            "val_samples": fitted.val_samples, "val_excluded_incomplete": fitted.val_excluded,
             "final_loss": last.get("loss"), "final_val_loss": last.get("val_loss"),
             "best_val_loss": result.best_val_loss,
             "median_samples_per_s": float(np.median(rates)) if rates else None,
-            "resumed_from_step": result.resumed_from, "device": str(device)}
+            "resumed_from_step": result.resumed_from, "device": str(job.device),
+            "world_size": place.world_size, "backend": place.backend,
+            "precision": fitted.trainer.precision,
+            "map_in_memory": fitted.trainer.train.map_in_memory is not None}
 
 
 def _figures(history: list[dict], out: Path, title: str) -> None:

@@ -1,0 +1,166 @@
+"""Input-path benchmark: samples/s the training input path delivers per process, map in memory
+and streamed, against what one accelerator consumes.
+
+    python benchmarks/bench_train_input.py [--store-samples 8192] [--epochs 1] [--device cpu]
+                                           [--path current|legacy] [--threads 1]
+
+The store is synthetic with the features stage's layout (benchmarks/_model_inputs.py: 64
+polylines x 10 points x 17 channels, 16 agents, Blosc zstd-5 + shuffle, map chunks of 64
+samples), or `--store DIR` (an existing samples.zarr/<split> group). Batches of 256 over
+`--epochs` epochs from a fresh reader (a streamed epoch decompresses every map chunk once).
+
+Paths:
+- current: what models.train.Trainer consumes: models.data.InputPipeline (the step's global
+  batch, this process's rows, trimmed to the global batch's used entity slots) behind the
+  background prefetch thread (models.prefetch.Prefetcher), tensors on `--device` (pinned host
+  memory + non_blocking copies on CUDA); timed as the consumer sees it (wait for the next
+  batch and its copy to the device).
+- legacy: the path before issue 21 (BatchOrder -> MapReader.read -> batch_arrays ->
+  scene_batch + target tensors, synchronously). It only uses interfaces that older trees
+  have, so `PYTHONPATH=/path/to/old/tree python benchmarks/bench_train_input.py --path
+  legacy` measures an older tree.
+
+Also printed: the store's raw map decompression rate (every map chunk read once, the
+decompression threads as set by `--threads`), the streamed path's ceiling.
+
+What an accelerator consumes: FLOPs per training sample of the paper model, counted with
+torch.utils.flop_counter (matmuls and convolutions, forward + backward) on one batch, divided
+by an assumed sustained rate: `--accel-tflops` (default 100 TFLOP/s: about a third of an H100's
+dense bf16 peak, a typical utilisation for a model of this size). The model is small, so
+the input path must keep up with that many samples/s per GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import zarr
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _model_inputs import BATCH, synthetic_arrays, write_store  # noqa: E402
+
+from models.config import preset  # noqa: E402
+from models.data import BatchOrder, MapReader, batch_arrays, load_split_data  # noqa: E402
+from models.inputs import scene_batch  # noqa: E402
+
+
+def legacy_epochs(data, cfg, epochs: int) -> list[float]:
+    order = BatchOrder(data, BATCH, seed=0)
+    reader = MapReader(data)
+    times = []
+    for step in range(epochs * order.steps_per_epoch):
+        t0 = time.perf_counter()
+        arrays = batch_arrays(data, order.batch(step), reader)
+        scene_batch(arrays, slice(None), cfg.goal, cfg.num_map_polylines)
+        {k: torch.from_numpy(arrays[k]) for k in ("z_norm", "future", "future_valid")}
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def current_epochs(data, cfg, epochs: int, device: torch.device, depth: int) -> list[float]:
+    from models.data import InputPipeline
+    from models.prefetch import Prefetcher
+
+    order = BatchOrder(data, BATCH, seed=0)
+    pipeline = InputPipeline(data, order, cfg, rank=0, world_size=1,
+                             pin_memory=device.type == "cuda")
+    steps = epochs * order.steps_per_epoch
+    times = []
+    with Prefetcher(pipeline.host_batch, 0, steps, depth) as prefetch:
+        for step in range(steps):
+            t0 = time.perf_counter()
+            batch = prefetch.get(step).to(device)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            times.append(time.perf_counter() - t0)
+            del batch
+    return times
+
+
+def decompress_rate(group: zarr.Group, p: int) -> float:
+    m = group["map"]
+    cl = int(m.chunks[0])
+    t0 = time.perf_counter()
+    for start in range(0, int(m.shape[0]), cl):
+        np.asarray(m[start:start + cl, :p])
+    return int(m.shape[0]) / (time.perf_counter() - t0)
+
+
+def flops_per_sample(cfg, arrays: dict[str, np.ndarray], z: np.ndarray) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from models.networks import LatentDiffusion
+    torch.manual_seed(0)
+    model = LatentDiffusion(cfg)
+    batch = scene_batch(arrays, slice(0, BATCH), cfg.goal, cfg.num_map_polylines)
+    z0 = torch.from_numpy(z[:BATCH])
+    with FlopCounterMode(display=False) as counter:
+        model.loss(batch, z0).backward()
+    return counter.get_total_flops() / BATCH
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--store-samples", type=int, default=8192)
+    ap.add_argument("--store", type=Path, default=None)
+    ap.add_argument("--epochs", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=3, help="runs per path; medians reported")
+    ap.add_argument("--path", choices=("current", "legacy"), default="current")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--depth", type=int, default=4, help="prefetch depth (current path)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads and Blosc decompression threads")
+    ap.add_argument("--accel-tflops", type=float, default=100.0)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    paper, _ = preset("paper")
+    print(f"# bench_train_input: {os.cpu_count()} CPUs, torch {torch.__version__}, zarr "
+          f"{zarr.__version__}, path {args.path}, device {device}, {args.threads} thread(s); "
+          f"load average {os.getloadavg()[0]:.2f}\n")
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.store is None:
+            arrays = synthetic_arrays(args.store_samples, seed=0)
+            store = Path(tmp) / "samples.zarr" / "training"
+            write_store(store, arrays)
+        else:
+            store = args.store
+            g = zarr.open_group(str(store), mode="r")
+            arrays = {n: np.asarray(g[n][...]) for n in g.array_keys()}
+        group = zarr.open_group(str(store), mode="r")
+        n = len(arrays["future"])
+        z = np.clip(np.random.default_rng(0).normal(0, 0.3, (n, 16)), -1, 1).astype(np.float32)
+        rows = []
+        for label, limit in (("map in memory", 64 << 30), ("map streamed", 0)):
+            data = load_split_data(group, z, np.ones(n, bool), paper.num_map_polylines,
+                                   memory_limit_bytes=limit)
+            rates = []
+            for _ in range(args.repeats):
+                t = (legacy_epochs(data, paper, args.epochs) if args.path == "legacy" else
+                     current_epochs(data, paper, args.epochs, device, args.depth))
+                rates.append(BATCH * len(t) / sum(t))
+            rows.append((label, statistics.median(rates), rates))
+        raw = decompress_rate(group, paper.num_map_polylines or 64)
+        fps = flops_per_sample(paper, arrays, z)
+    need = args.accel_tflops * 1e12 / fps
+    print(f"store: {n:,} samples; map decompression alone: {raw:,.0f} samples/s\n")
+    print(f"paper model: {fps / 1e6:,.1f} MFLOP per training sample (forward + backward); "
+          f"an accelerator at {args.accel_tflops:g} TFLOP/s sustained consumes "
+          f"{need:,.0f} samples/s\n")
+    print("| input path | samples/s (median) | runs | / accelerator need |")
+    print("|---|---:|---|---:|")
+    for label, rate, rates in rows:
+        print(f"| {args.path}, {label} | {rate:,.0f} | "
+              f"{', '.join(f'{r:,.0f}' for r in rates)} | {rate / need:.2f}x |")
+
+
+if __name__ == "__main__":
+    main()
