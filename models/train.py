@@ -160,7 +160,7 @@ class Trainer:
             from torch.nn.parallel import DistributedDataParallel
             step_loss = DistributedDataParallel(
                 step_loss, device_ids=[self.device] if self.device.type == "cuda" else None,
-                broadcast_buffers=False,             # the buffers (input statistics) are fixed
+                forward_sync_buffers=False,   # the buffers (input statistics) are fixed
                 find_unused_parameters=model_config.goal == "none")   # goal_mlp unused
         self.step_loss = torch.compile(step_loss) if compile_model else step_loss
         self._prefetch: Prefetcher | None = None
