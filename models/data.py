@@ -18,6 +18,8 @@ current and the next group are in memory (2 x buffer_chunks chunks, each at most
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -149,21 +151,39 @@ class BatchOrder:
 
 class MapReader:
     """map / map_valid for positions of a SplitData, from memory or by whole chunks (the
-    `cache_chunks` most recently decoded ones are kept)."""
+    `cache_chunks` most recently decoded ones are kept; the chunks a read misses are decoded
+    by `threads` threads at once: Blosc releases the GIL)."""
 
-    def __init__(self, data: SplitData, cache_chunks: int = 128) -> None:
+    def __init__(self, data: SplitData, cache_chunks: int = 128, threads: int | None = None
+                 ) -> None:
         self.data = data
         self.cache_chunks = cache_chunks
         self._cache: dict[int, np.ndarray] = {}
+        self._array = data.map_group["map"]                  # one handle (opening costs ms)
+        self._chunk_rows = int(self._array.chunks[0])
+        self._p = data.num_map_polylines or int(self._array.shape[1])
+        self.threads = threads or min(4, os.cpu_count() or 1)
+        self._pool: ThreadPoolExecutor | None = None
 
-    def _chunk(self, c: int) -> np.ndarray:
-        if c not in self._cache:
-            if len(self._cache) >= self.cache_chunks:
-                self._cache.pop(next(iter(self._cache)))
-            g, cl = self.data.map_group, self.data.map_chunk_rows
-            p = self.data.num_map_polylines or g["map"].shape[1]
-            self._cache[c] = np.asarray(g["map"][c * cl:(c + 1) * cl, :p])
-        return self._cache[c]
+    def _decode(self, c: int) -> np.ndarray:
+        cl = self._chunk_rows
+        return np.asarray(self._array[c * cl:(c + 1) * cl, :self._p])
+
+    def _chunks(self, chunks: np.ndarray) -> dict[int, np.ndarray]:
+        """Chunk index -> decoded map rows, for every index in `chunks` (unique)."""
+        missing = [int(c) for c in chunks if int(c) not in self._cache]
+        if len(missing) > 1 and self.threads > 1:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="map-decode")
+            decoded = list(self._pool.map(self._decode, missing))
+        else:
+            decoded = [self._decode(c) for c in missing]
+        for c, a in zip(missing, decoded):
+            self._cache[c] = a
+        got = {int(c): self._cache[int(c)] for c in chunks}
+        while len(self._cache) > max(self.cache_chunks, len(chunks)):
+            self._cache.pop(next(iter(self._cache)))         # the oldest first
+        return got
 
     def read(self, positions: np.ndarray, polylines: int | None = None
              ) -> tuple[np.ndarray, np.ndarray]:
@@ -174,14 +194,14 @@ class MapReader:
         if self.data.map_in_memory is not None:
             return self.data.map_in_memory[0][positions, :p], valid
         rows = self.data.rows[positions]
-        cl = self.data.map_chunk_rows
+        cl = self._chunk_rows
         chunks = rows // cl
-        first = self._chunk(int(chunks[0])) if len(rows) else None
-        out = np.empty((len(rows), p, *self.data.map_group["map"].shape[2:]),
-                       first.dtype if first is not None else np.float32)
-        for c in np.unique(chunks):
+        unique = np.unique(chunks)
+        decoded = self._chunks(unique)
+        out = np.empty((len(rows), p, *self._array.shape[2:]), self._array.dtype)
+        for c in unique:
             sel = np.flatnonzero(chunks == c)
-            out[sel] = self._chunk(int(c))[rows[sel] - c * cl, :p]
+            out[sel] = decoded[int(c)][rows[sel] - c * cl, :p]
         return out, valid
 
 

@@ -198,3 +198,35 @@ def test_evaluate_with_ddpm_runs_all_timesteps(trained, tmp_path):
     diffusion = pl.read_parquet(d / "results.parquet").filter(pl.col("method") == "diffusion")
     assert diffusion.height == 4 * 2 and set(diffusion["num_steps"]) == {500}
     assert set(diffusion["sampler"]) == {"ddpm"} and diffusion["min_ade"].is_finite().all()
+
+
+def test_two_torchrun_ranks_build_the_same_artifact(data):
+    """`torchrun --nproc-per-node 2 -m pipelines run train`: rank 0 alone writes one artifact,
+    of the 1-process run's fingerprint, with world_size 2 in its manifest and the same loss
+    curve (within 1e-5, tests/test_train_distributed.py); a rerun is a cache hit in both
+    ranks."""
+    import os
+    import subprocess
+    import sys
+
+    one, two = data / "one_rank", data / "two_ranks"
+    for art in (one, two):
+        shutil.copytree(data / "art", art)
+    small = [*TRAIN, "--set", "train.batch_size=16"]
+    assert _run("run", "train", "--artifacts", one, *small) == 0
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
+           "2", "-m", "pipelines", "run", "train", "--artifacts", str(two), *small]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    for attempt in ("build", "cache hit"):
+        done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert done.stdout.count("cache hit, skipped") == 2                # both ranks
+    (a,), (b,) = _only(one, "train"), _only(two, "train")
+    assert a.name == b.name
+    assert _manifest(a)["counts"]["world_size"] == 1
+    assert _manifest(b)["counts"]["world_size"] == 2
+    assert _manifest(b)["counts"]["backend"] == "gloo"
+    curves = [[json.loads(line)["loss"] for line in (p / "metrics.jsonl").read_text().splitlines()]
+              for p in (a, b)]
+    np.testing.assert_allclose(curves[0], curves[1], rtol=1e-5)
+    assert sorted(p.name for p in b.iterdir()) == sorted(p.name for p in a.iterdir())

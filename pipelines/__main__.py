@@ -1,0 +1,6 @@
+"""`python -m pipelines ...` = the `pipelines` command (what `torchrun -m pipelines run train`
+launches in every rank)."""
+
+from pipelines.cli import main
+
+raise SystemExit(main())
