@@ -32,8 +32,9 @@ PAPER = {
     "train": {"preset": "tuned", "model": "diffusion", "goal": "route", "goal_dropout": 0.1,
               "steps": 0, "batch_size": 0, "checkpoint_every": 0, "prediction": "preset",
               "latent_scale": 0.0, "metre_weighting": -1.0, "ema_decay": -1.0, "noise_draws": 0,
-              "seed": 0, "precision": "fp32", "complete_only": True, "device": "auto",
-              "selection": ""},
+              "seed": 0, "precision": "auto", "compile": False, "prefetch": 2,
+              "map_memory_share": 0.5, "dist_timeout_s": 600.0, "complete_only": True,
+              "device": "auto", "selection": ""},
     "evaluate": {"experiment": "all", "split": "validation", "train_preset": "train", "k": 20,
                  "k_womd": 6, "sampler": "ddim", "num_steps": 100,
                  "sweep_steps": [10, 20, 50, 100, 200], "eta": 0.0, "clip_sample": True,
@@ -141,7 +142,8 @@ BAD = [
      "evaluate (from --set optim.lr=1)"),
     (["train.lr=1"],
      "train.lr: unknown key; known keys: preset, model, goal, goal_dropout, steps, batch_size, "
-     "checkpoint_every, prediction, latent_scale, metre_weighting, ema_decay, noise_draws, seed, precision, complete_only, device, selection (from --set train.lr=1)"),
+     "checkpoint_every, prediction, latent_scale, metre_weighting, ema_decay, noise_draws, seed, precision, compile, prefetch, map_memory_share, "
+     "dist_timeout_s, complete_only, device, selection (from --set train.lr=1)"),
     (["curate.min_displacement_m=abc"],
      "curate.min_displacement_m: expected a float, got string 'abc' "
      "(from --set curate.min_displacement_m=abc)"),
