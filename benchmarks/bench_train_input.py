@@ -11,10 +11,13 @@ samples), or `--store DIR` (an existing samples.zarr/<split> group). Batches of 
 
 Paths:
 - current: what models.train.Trainer consumes: models.data.InputPipeline (the step's global
-  batch, this process's rows, trimmed to the global batch's used entity slots) behind the
-  background prefetch thread (models.prefetch.Prefetcher), tensors on `--device` (pinned host
-  memory + non_blocking copies on CUDA); timed as the consumer sees it (wait for the next
-  batch and its copy to the device).
+  batch, this process's rows, trimmed to the global batch's used entity slots), tensors on
+  `--device` (pinned host memory + non_blocking copies on CUDA). Three loops: (1) batches
+  made in the consumer's thread and nothing else (what one process's input path delivers);
+  (2) the same, the consumer then "computing" each step for the time the accelerator below
+  would take (a sleep, which releases the GIL as waiting for a GPU does); (3) as (2) with
+  the background prefetch thread (models.prefetch.Prefetcher, `--depth` batches ahead):
+  (3) against (2) shows how much of batch assembly the thread hides.
 - legacy: the path before issue 21 (BatchOrder -> MapReader.read -> batch_arrays ->
   scene_batch + target tensors, synchronously). It only uses interfaces that older trees
   have, so `PYTHONPATH=/path/to/old/tree python benchmarks/bench_train_input.py --path
@@ -25,9 +28,10 @@ decompression threads as set by `--threads`), the streamed path's ceiling.
 
 What an accelerator consumes: FLOPs per training sample of the paper model, counted with
 torch.utils.flop_counter (matmuls and convolutions, forward + backward) on one batch, divided
-by an assumed sustained rate: `--accel-tflops` (default 100 TFLOP/s: about a third of an H100's
-dense bf16 peak, a typical utilisation for a model of this size). The model is small, so
-the input path must keep up with that many samples/s per GPU.
+by an assumed sustained rate: `--accel-tflops` (default 100 TFLOP/s: about a tenth of an
+H100 SXM's dense bf16 peak of 989 TFLOP/s; the model's matmuls are small, d_model 256, so a
+low utilisation is the realistic case; an assumption, not a measurement). The input path of
+each process must deliver that many samples/s to keep its GPU busy.
 """
 
 from __future__ import annotations
@@ -65,7 +69,10 @@ def legacy_epochs(data, cfg, epochs: int) -> list[float]:
     return times
 
 
-def current_epochs(data, cfg, epochs: int, device: torch.device, depth: int) -> list[float]:
+def current_epochs(data, cfg, epochs: int, device: torch.device, depth: int,
+                   compute_s: float = 0.0) -> list[float]:
+    """Seconds per step of a loop that takes each batch (to `device`) and then "computes" for
+    `compute_s` (a sleep: the GIL released, as while a GPU runs the step)."""
     from models.data import InputPipeline
     from models.prefetch import Prefetcher
 
@@ -80,6 +87,8 @@ def current_epochs(data, cfg, epochs: int, device: torch.device, depth: int) -> 
             batch = prefetch.get(step).to(device)
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
+            if compute_s:
+                time.sleep(compute_s)
             times.append(time.perf_counter() - t0)
             del batch
     return times
@@ -138,19 +147,29 @@ def main() -> None:
         group = zarr.open_group(str(store), mode="r")
         n = len(arrays["future"])
         z = np.clip(np.random.default_rng(0).normal(0, 0.3, (n, 16)), -1, 1).astype(np.float32)
+        fps = flops_per_sample(paper, arrays, z)
+        need = args.accel_tflops * 1e12 / fps
+        step_s = BATCH / need          # what the accelerator takes per batch
         rows = []
         for label, limit in (("map in memory", 64 << 30), ("map streamed", 0)):
             data = load_split_data(group, z, np.ones(n, bool), paper.num_map_polylines,
                                    memory_limit_bytes=limit)
-            rates = []
+            runs: dict[str, list[float]] = {}
             for _ in range(args.repeats):
-                t = (legacy_epochs(data, paper, args.epochs) if args.path == "legacy" else
-                     current_epochs(data, paper, args.epochs, device, args.depth))
-                rates.append(BATCH * len(t) / sum(t))
-            rows.append((label, statistics.median(rates), rates))
+                if args.path == "legacy":
+                    t = legacy_epochs(data, paper, args.epochs)
+                    runs.setdefault(f"legacy, {label}", []).append(BATCH * len(t) / sum(t))
+                    continue
+                for name, depth, compute in (
+                        (f"current, {label}, no thread", 0, 0.0),
+                        (f"current, {label}, + {1e3 * step_s:.1f} ms compute, no prefetch",
+                         0, step_s),
+                        (f"current, {label}, + {1e3 * step_s:.1f} ms compute, prefetch "
+                         f"{args.depth}", args.depth, step_s)):
+                    t = current_epochs(data, paper, args.epochs, device, depth, compute)
+                    runs.setdefault(name, []).append(BATCH * len(t) / sum(t))
+            rows += [(k, statistics.median(v), v) for k, v in runs.items()]
         raw = decompress_rate(group, paper.num_map_polylines or 64)
-        fps = flops_per_sample(paper, arrays, z)
-    need = args.accel_tflops * 1e12 / fps
     print(f"store: {n:,} samples; map decompression alone: {raw:,.0f} samples/s\n")
     print(f"paper model: {fps / 1e6:,.1f} MFLOP per training sample (forward + backward); "
           f"an accelerator at {args.accel_tflops:g} TFLOP/s sustained consumes "
@@ -158,7 +177,7 @@ def main() -> None:
     print("| input path | samples/s (median) | runs | / accelerator need |")
     print("|---|---:|---|---:|")
     for label, rate, rates in rows:
-        print(f"| {args.path}, {label} | {rate:,.0f} | "
+        print(f"| {label} | {rate:,.0f} | "
               f"{', '.join(f'{r:,.0f}' for r in rates)} | {rate / need:.2f}x |")
 
 
