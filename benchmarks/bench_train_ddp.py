@@ -8,7 +8,7 @@ Runs models.train.Trainer end to end (input pipeline + prefetch thread, forward,
 DDP gradient average, AdamW, EMA on rank 0) on a synthetic store with the features stage's
 layout (benchmarks/_model_inputs.py), map in memory, for `--steps` steps, and reads the
 samples/s of its metric lines (every 5 steps; the first line, which holds start-up, is
-dropped; median of the rest). Configurations:
+dropped; median over the rest of `--rounds` interleaved runs). Configurations:
 
 - 1 process, 1 thread;  1 process, 2 threads;  2 ranks x 1 thread (torchrun --standalone).
 
@@ -102,6 +102,7 @@ def main() -> None:
     ap.add_argument("--precision", default="auto")
     ap.add_argument("--compile", action="store_true")
     ap.add_argument("--nproc", type=int, default=2, help="ranks of the distributed run")
+    ap.add_argument("--rounds", type=int, default=2, help="interleaved rounds of the runs")
     ap.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
     ap.add_argument("--worker", nargs=2, type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -117,16 +118,18 @@ def main() -> None:
                   str(args.batch), "--device", args.device, "--precision", args.precision,
                   *(["--compile"] if args.compile else []), "--worker", str(store), str(out)]
         me = [sys.executable, str(Path(__file__).resolve())]
-        rows = []
         single = [(1, 1)] if args.device == "cuda" else [(1, 1), (1, 2)]
-        for procs, threads in single + [(args.nproc, 1)]:
-            if procs == 1:
-                cmd = [*me, "--threads", str(threads), *common]
-            else:
-                cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone",
-                       "--nproc-per-node", str(procs), me[1], "--threads", "1", *common]
-            rates = run(cmd, threads, out)
-            rows.append((procs, threads, statistics.median(rates), rates))
+        configs = single + [(args.nproc, 1)]
+        got: dict[tuple[int, int], list[float]] = {c: [] for c in configs}
+        for r in range(args.rounds):      # interleaved, alternating order: load drifts
+            for procs, threads in (configs if r % 2 == 0 else configs[::-1]):
+                if procs == 1:
+                    cmd = [*me, "--threads", str(threads), *common]
+                else:
+                    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+                           "--nproc-per-node", str(procs), me[1], "--threads", "1", *common]
+                got[(procs, threads)] += run(cmd, threads, out)
+        rows = [(p, t, statistics.median(v), v) for (p, t), v in got.items()]
     print(f"# bench_train_ddp: {os.cpu_count()} CPUs, preset {args.preset}, global batch "
           f"{args.batch}, {args.steps} steps, device {args.device}; load average "
           f"{os.getloadavg()[0]:.2f} at the end\n")
