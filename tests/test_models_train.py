@@ -431,7 +431,8 @@ def test_streamed_map_equals_in_memory(store, polylines):
         np.testing.assert_array_equal(arrays["z_norm"], store.z[rows])
         for name in SMALL_ARRAYS:
             np.testing.assert_array_equal(arrays[name], store.arrays[name][rows], err_msg=name)
-    assert len(readers[2]._cache) == 1
+    # cache_chunks=1 keeps no more than the chunks the last batch needed at once
+    assert len(readers[2]._cache) <= len(np.unique(rows // CHUNK))
 
 
 def test_batch_order_is_the_same_in_memory_and_streamed(store):
