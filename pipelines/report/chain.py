@@ -125,7 +125,8 @@ def _train_overrides(config: dict[str, Any], defaults: dict[str, Any]) -> list[s
                        ("goal_dropout", model.get("goal_dropout")), ("seed", train.get("seed")),
                        ("precision", train.get("precision")),
                        ("complete_only", config.get("complete_only")),
-                       ("device", config.get("device"))):
+                       ("device", config.get("device")),
+                       ("compile", config.get("compile"))):
         if value is not None:
             section[key] = value
     from pipelines.stages.train import resolve_config
