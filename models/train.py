@@ -157,11 +157,18 @@ class Trainer:
             self.optimizer, T_0=config.restart_period, eta_min=config.eta_min)
         step_loss: nn.Module = StepLoss(self.model, config.noise_draws)
         if place.enabled:
+            import inspect
+
             from torch.nn.parallel import DistributedDataParallel
+            # the buffers (input statistics) are fixed: no sync in every forward (the
+            # keyword's name changed in torch 2.13)
+            no_sync = ("forward_sync_buffers" if "forward_sync_buffers" in
+                       inspect.signature(DistributedDataParallel).parameters
+                       else "broadcast_buffers")
             step_loss = DistributedDataParallel(
                 step_loss, device_ids=[self.device] if self.device.type == "cuda" else None,
-                forward_sync_buffers=False,   # the buffers (input statistics) are fixed
-                find_unused_parameters=model_config.goal == "none")   # goal_mlp unused
+                find_unused_parameters=model_config.goal == "none",   # goal_mlp unused
+                **{no_sync: False})
         self.step_loss = torch.compile(step_loss) if compile_model else step_loss
         self._prefetch: Prefetcher | None = None
 
