@@ -22,6 +22,9 @@ to the ego's current heading. Units: metres, m/s, radians. The array layout is
   default). A goal is valid when its step is valid or inside an interpolated gap (not after
   the last valid step); an invalid goal is zeros. The goal is an oracle taken from the logged
   future.
+- eval_* (scoring only, never model inputs; see features.schema): the selected agents'
+  logged futures (valid steps only, no filling), the ego's box size, and the nearest
+  drivable lane and road-edge pieces for the off-road metric.
 """
 
 from __future__ import annotations
@@ -34,12 +37,52 @@ import numpy as np
 from features.config import FUTURE_STEPS, HISTORY_STEPS, FeatureConfig
 from features.parked import LaneSegments, parked_flags
 from features.polylines import MapPolylines
-from features.schema import sample_arrays
+from features.schema import EVAL_ALL_M, EVAL_LANES, EVAL_ROAD_EDGES, MAP_CHANNELS, sample_arrays
+from womd_curation.curation import MAX_ABS_COORDINATE
 from womd_curation.scenario import ObjectType, Scenario
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
+    with np.errstate(invalid="ignore"):
+        return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+_TYPE_CODE = MAP_CHANNELS.index("type_code") - 4  # in MapPolylines.attributes
+LANE_BIKE = 3  # LaneCenter.Type BIKE_LANE: not drivable
+RADIUS_MARGIN_M = 0.5
+"""eval_map_radius is the first piece left out's distance (to its resampled chords) minus
+this: resampling moves a piece's nearest point by less than that."""
+
+
+def _subset(p: MapPolylines, keep: np.ndarray) -> MapPolylines:
+    """The features of `p` where `keep` (F,) is true."""
+    idx = np.flatnonzero(keep)
+    starts, ends = p.offsets[idx], p.offsets[idx + 1]
+    src = (np.concatenate([np.arange(a, b) for a, b in zip(starts, ends)]) if idx.size
+           else np.zeros(0, np.int64))
+    offsets = np.concatenate([[0], np.cumsum(ends - starts)]).astype(np.int64)
+    return MapPolylines(p.features[idx], p.kind[idx], offsets, p.px[src], p.py[src],
+                        p.attributes[idx])
+
+
+def _chord_distance(points: np.ndarray, origin: np.ndarray) -> float:
+    """Distance from origin (2,) to the polyline through points (K, 2)."""
+    a, b = points[:-1] - origin, points[1:] - origin
+    d = b - a
+    t = np.clip(-(a * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-12), 0.0, 1.0)
+    q = a + t[:, None] * d
+    return float(np.sqrt((q * q).sum(-1)).min())
+
+
+def _eval_pieces(p: MapPolylines, origin: np.ndarray, num: int, config: FeatureConfig
+                 ) -> tuple[np.ndarray, float]:
+    """(the `num` nearest pieces' points (n, K, 2) world, the radius within which every
+    piece is among them: EVAL_ALL_M when all are)."""
+    pts, _, _ = p.nearest_pieces(origin, num + 1, config.points_per_polyline,
+                                 config.map_polyline_max_length_m)
+    if len(pts) <= num:
+        return pts, EVAL_ALL_M
+    return pts[:num], max(0.0, _chord_distance(pts[num], origin) - RADIUS_MARGIN_M)
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,6 +108,15 @@ class Scene:
         return self.scenario.tracks.wrapped_heading()
 
     @cached_property
+    def eval_polylines(self) -> tuple[MapPolylines, MapPolylines]:
+        """(drivable lanes: lane centres that are not bike lanes, road edges) for scoring."""
+        sc = self.scenario
+        lanes = MapPolylines.build(sc.map_features, sc.signals, sc.current_time_index, ("lane",))
+        edges = MapPolylines.build(sc.map_features, sc.signals, sc.current_time_index,
+                                   ("road_edge",))
+        return _subset(lanes, lanes.attributes[:, _TYPE_CODE] != LANE_BIKE), edges
+
+    @cached_property
     def lanes(self) -> LaneSegments | None:
         return (LaneSegments.from_map(self.scenario.map_features)
                 if self.config.parked_rule == "causal" else None)
@@ -86,6 +138,24 @@ def _wrapped(h: np.ndarray) -> np.ndarray:
 def empty_sample(config: FeatureConfig) -> dict[str, np.ndarray]:
     """A sample of zeros / False with the schema's shapes and dtypes."""
     return {s.name: np.zeros(s.shape, s.dtype) for s in sample_arrays(config)}
+
+
+def _eval_agents(out: dict[str, np.ndarray], t, sel: np.ndarray, cur: int, h0: float,
+                 to_ego) -> None:
+    """eval_agents_future*: the logged future of the agents in slots 0..len(sel)-1."""
+    if not sel.size:
+        return
+    fsteps = np.arange(cur + 1, cur + 1 + FUTURE_STEPS)
+    inside = fsteps < t.num_steps
+    fc = np.clip(fsteps, 0, t.num_steps - 1)
+    fx, fy = to_ego(t.x[sel][:, fc].astype(np.float64), t.y[sel][:, fc].astype(np.float64))
+    fh = _wrap(_wrapped(t.heading[sel][:, fc]) - h0)
+    valid = (inside & t.valid[sel][:, fc] & np.isfinite(fx) & np.isfinite(fy)
+             & np.isfinite(fh))
+    n = sel.size
+    out["eval_agents_future"][:n] = np.where(valid[..., None], np.stack([fx, fy], -1), 0.0)
+    out["eval_agents_future_heading"][:n] = np.where(valid, fh, 0.0)
+    out["eval_agents_future_valid"][:n] = valid
 
 
 def extract_sample(scenario: Scenario, ego_track_index: int, config: FeatureConfig,
@@ -168,6 +238,16 @@ def extract_sample(scenario: Scenario, ego_track_index: int, config: FeatureConf
                            parked], axis=1)
         out["agents"][:n] = agents
         out["agents_valid"][:n] = True
+    _eval_agents(out, t, sel, cur, h0, to_ego)
+    out["eval_ego_size"][:] = (t.length[e, cur], t.width[e, cur])
+    origin = np.array([x0, y0])
+    for (name, num), poly, r in zip((("eval_lanes", EVAL_LANES), ("eval_road_edges",
+                                     EVAL_ROAD_EDGES)), scene.eval_polylines, (0, 1)):
+        pts, radius = _eval_pieces(poly, origin, num, config)
+        if len(pts):
+            out[name][:len(pts)] = np.stack(to_ego(pts[..., 0], pts[..., 1]), axis=-1)
+            out[f"{name}_valid"][:len(pts)] = True
+        out["eval_map_radius"][r] = radius
 
     # Map.
     pts, dirs, attrs = scene.polylines.nearest_pieces(

@@ -24,6 +24,24 @@ Channel layouts (last axis):
 - ``goal_route`` (G, 2), ``goal_endpoint`` (2,): x, y.
 - ``future`` (80, 2), steps current+1 .. current+80: x, y. ``future_heading`` (80,): heading
   relative to the ego's current heading, wrapped to [-pi, pi).
+
+Evaluation-only arrays (EVAL_ONLY_ARRAYS, names ``eval_*``; schema version 2): ground truth
+for the safety metrics (models.safety). They hold the future, so they are **never a model or
+guidance input** (models.inputs.SCENE_ARRAYS excludes them; tested):
+
+- ``eval_agents_future`` (A, 80, 2), ``eval_agents_future_heading`` (A, 80),
+  ``eval_agents_future_valid`` (A, 80): the logged future of the agent in each slot of
+  ``agents`` (same slots), steps current+1 .. current+80, ego frame; heading relative to the
+  ego's current heading, wrapped to [-pi, pi); invalid steps are zeros (no interpolation).
+  Agent box sizes are ``agents``' length / width (current step).
+- ``eval_ego_size`` (2,): the ego's length, width at the current step.
+- ``eval_lanes`` (EVAL_LANES, K, 2), ``eval_lanes_valid``: the nearest drivable lane
+  centreline pieces (lanes that are not bike lanes, split like ``map``), x, y; more of them
+  than ``map`` holds, to cover the whole horizon. ``eval_road_edges`` (EVAL_ROAD_EDGES, K, 2),
+  ``eval_road_edges_valid``: the nearest road-edge pieces.
+- ``eval_map_radius`` (2,): (lanes, road edges) every piece of that kind nearer to the ego
+  than this is stored (EVAL_ALL_M when every piece of the scenario is), so a point farther
+  than it may lie near a piece that is not stored.
 """
 
 from __future__ import annotations
@@ -34,7 +52,8 @@ import numpy as np
 
 from features.config import FUTURE_STEPS, HISTORY_STEPS, FeatureConfig
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""1: the model inputs and the ego's future; 2: + the evaluation-only arrays."""
 
 EGO_CHANNELS = ("x", "y", "cos_heading", "sin_heading", "vx", "vy")
 AGENT_CHANNELS = ("x", "y", "vx", "vy", "cos_yaw", "sin_yaw", "length", "width",
@@ -45,6 +64,16 @@ MAP_CHANNELS = ("x", "y", "dir_cos", "dir_sin", *MAP_KIND_CHANNELS, "type_code",
                 "has_signal", "signal_stop", "signal_caution", "signal_go", "signal_state")
 
 AGENT_IS_PARKED = AGENT_CHANNELS.index("is_parked")
+AGENT_LENGTH = AGENT_CHANNELS.index("length")
+AGENT_WIDTH = AGENT_CHANNELS.index("width")
+
+EVAL_LANES = 256
+"""Drivable lane pieces stored for scoring (``map`` holds the model's P nearest)."""
+EVAL_ROAD_EDGES = 128
+"""Road-edge pieces stored for scoring."""
+EVAL_ALL_M = 1.0e6
+"""``eval_map_radius`` when every piece of the scenario is stored (finite: the store holds
+no inf)."""
 
 
 class ArraySpec(NamedTuple):
@@ -78,6 +107,25 @@ def sample_arrays(config: FeatureConfig | None = None) -> tuple[ArraySpec, ...]:
         ArraySpec("future", (FUTURE_STEPS, 2), f32),
         ArraySpec("future_heading", (FUTURE_STEPS,), f32),
         ArraySpec("future_valid", (FUTURE_STEPS,), b),
+        *eval_arrays(c),
+    )
+
+
+def eval_arrays(config: FeatureConfig | None = None) -> tuple[ArraySpec, ...]:
+    """The evaluation-only arrays of one sample (never model inputs), in store order."""
+    c = config or FeatureConfig()
+    f32, b = np.dtype(np.float32), np.dtype(np.bool_)
+    a, k = c.num_agents, c.points_per_polyline
+    return (
+        ArraySpec("eval_agents_future", (a, FUTURE_STEPS, 2), f32),
+        ArraySpec("eval_agents_future_heading", (a, FUTURE_STEPS), f32),
+        ArraySpec("eval_agents_future_valid", (a, FUTURE_STEPS), b),
+        ArraySpec("eval_ego_size", (2,), f32),
+        ArraySpec("eval_lanes", (EVAL_LANES, k, 2), f32),
+        ArraySpec("eval_lanes_valid", (EVAL_LANES,), b),
+        ArraySpec("eval_road_edges", (EVAL_ROAD_EDGES, k, 2), f32),
+        ArraySpec("eval_road_edges_valid", (EVAL_ROAD_EDGES,), b),
+        ArraySpec("eval_map_radius", (2,), f32),
     )
 
 
@@ -85,3 +133,6 @@ SAMPLE_ARRAYS: tuple[ArraySpec, ...] = sample_arrays()
 """The arrays for the default config (use sample_arrays(config) for any other)."""
 
 SAMPLE_ARRAY_NAMES: tuple[str, ...] = tuple(s.name for s in SAMPLE_ARRAYS)
+
+EVAL_ONLY_ARRAYS: tuple[str, ...] = tuple(s.name for s in eval_arrays())
+"""Arrays for scoring only: they hold the future and are never a model input."""

@@ -21,7 +21,7 @@ from pipelines.execution import Execution, shared_clients
 from pipelines.plots import plot_store_samples
 from pipelines.stages import STAGES
 from pipelines.stages import train as train_stage
-from pipelines.stages.evaluate import experiment_tables
+from pipelines.stages.evaluate import experiment_tables, safety_line
 from pipelines.stages.base import RunContext
 from womd_curation.sources import HELDOUT_SPLIT
 from womd_curation.synthetic import SyntheticConfig, generate_shards
@@ -91,6 +91,7 @@ def _summary(ctx: RunContext, manifests: dict, figures: list[Path]) -> list[str]
                      f"{e.counts['runs']} runs; per-sample results {root / 'results.parquet'}")
         lines += ["          figures: " + ", ".join(str(root / f) for f in e.counts["figures"])]
         summary = json.loads((root / "summary.json").read_text())  # K = 6 rows: tables.md
+        lines.append(safety_line(summary["experiments"], summary["runs"], e.config["k"]))
         lines += ["", experiment_tables(summary["experiments"], summary["runs"],
                                         [e.config["k"]])]
     return lines

@@ -25,11 +25,14 @@ from typing import Any
 import numpy as np
 import polars as pl
 import torch
+import zarr
 
 from features.dataset import load_split
+from features.schema import SCHEMA_VERSION as SAMPLE_SCHEMA_VERSION
 from models.checkpoint import CheckpointError, load_checkpoint, restore_model
-from models.evaluation import (EVAL_ARRAYS, Predict, bc_predict, constant_velocity_predict,
-                               diffusion_predict, evaluate)
+from models.evaluation import (EVAL_ARRAYS, SAFETY_ARRAYS, SAFETY_METRICS, Predict, bc_predict,
+                               constant_velocity_predict, diffusion_predict, evaluate,
+                               ground_truth_predict)
 from models.figures import plot_by_maneuver, plot_fanout, plot_sweep
 from models.planner import Planner
 from pipelines import selection
@@ -45,7 +48,7 @@ SCHEMA_VERSION = 1
 log = logging.getLogger("pipelines")
 METRICS = ("min_ade", "min_fde", "miss", "min_ade_3s", "min_fde_3s", "miss_3s",
            "min_ade_5s", "min_fde_5s", "miss_5s", "min_ade_8s", "min_fde_8s", "miss_8s",
-           "mean_ade", "sample_ade", "spread")
+           "mean_ade", "sample_ade", "spread", *SAFETY_METRICS)
 
 
 @dataclass(frozen=True)
@@ -75,7 +78,8 @@ def experiments(config: dict[str, Any]) -> dict[str, list[RunSpec]]:
     n = config["num_steps"] if s == "ddim" else 0  # DDPM: all T steps, set in run()
     route = RunSpec("diffusion", "diffusion_route", "route", "use", s, n)
     plan = {
-        "main": [RunSpec("constant_velocity", None, "none", "use", "-", 0),
+        "main": [RunSpec("ground_truth", None, "-", "use", "-", 0),
+                 RunSpec("constant_velocity", None, "none", "use", "-", 0),
                  RunSpec("bc_mlp", "bc_mlp", "route", "use", "-", 0), route],
         "sweep": [RunSpec("diffusion", "diffusion_route", "route", "use", "ddim", m)
                   for m in config["sweep_steps"]],
@@ -116,7 +120,15 @@ def load_scored_split(ctx: RunContext, features: Manifest, split: str, limit: in
     names = samples.splits(ctx.store, features)
     if split not in names:
         raise StageError(f"{features.ref} has no {split!r} split (it has {names})")
-    arrays = load_split(samples.store_path(ctx.store, features) / split, EVAL_ARRAYS)
+    group = samples.store_path(ctx.store, features) / split
+    present = set(zarr.open_group(str(group), mode="r").array_keys())
+    safety = [n for n in SAFETY_ARRAYS if n in present]
+    if len(safety) < len(SAFETY_ARRAYS):
+        log.warning("%s has no evaluation-only ground truth (sample schema < %d): the safety "
+                    "columns are NaN; they need a rebuilt features artifact (`pipelines run "
+                    "features`, then the stages after it)", features.ref, SAMPLE_SCHEMA_VERSION)
+        safety = []
+    arrays = load_split(group, EVAL_ARRAYS + tuple(safety))
     if rows is not None:
         if not len(rows):
             raise StageError(f"evaluate.selection has no {split!r} sample of {features.ref}")
@@ -171,6 +183,8 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
 
 
 def _predictor(run: RunSpec, loaded: dict[str, Any], config: dict[str, Any]) -> Predict:
+    if run.method == "ground_truth":
+        return ground_truth_predict
     if run.variant is None:
         return constant_velocity_predict
     model, codec = loaded[run.variant]
@@ -223,7 +237,8 @@ def _evaluate(ctx: RunContext, out: Path, config: dict[str, Any], features: Mani
         goal = variant_cfg.get("goal", "route")
         p = variant_cfg.get("num_map_polylines", 0)
         metrics, times, keep = evaluate(_predictor(r, loaded, config), arrays, goal, p, ks,
-                                        config["batch_scenes"], device, keep=fan_pos)
+                                        config["batch_scenes"], device, keep=fan_pos,
+                                        truth=r.method == "ground_truth")
         kept[key] = keep
         for k in ks:
             frame = index.select("sample_id", "sample_index", "maneuver").with_columns(
@@ -243,6 +258,7 @@ def _evaluate(ctx: RunContext, out: Path, config: dict[str, Any], features: Mani
     results.write_parquet(out / "results.parquet")
     experiments = {name: [r.key for r in rs] for name, rs in plan.items()}
     (out / "tables.md").write_text(experiment_tables(experiments, summary, ks) + "\n\n"
+                                   + safety_tables(experiments, summary, ks) + "\n\n"
                                    + _maneuver_table(results, config["k"]) + "\n")
     (out / "summary.json").write_text(json.dumps(
         {"experiments": experiments, "runs": summary}, indent=2, allow_nan=True) + "\n")
@@ -300,6 +316,59 @@ def experiment_tables(experiments: dict[str, list[str]], runs: dict[str, dict],
     return "\n\n".join(parts)
 
 
+SAFETY_COLUMNS = (("collision_rate", "collision"), ("collision_best", "best plan collides"),
+                  ("offroad_rate", "off-road"), ("offroad_best", "best plan off-road"),
+                  ("uncomfortable_rate", "uncomfortable"),
+                  ("uncomfortable_best", "best plan uncomfortable"),
+                  ("offroad_unknown", "steps off the map"), ("max_lon_accel", "max accel"),
+                  ("max_decel", "max decel"), ("max_lat_accel", "max lat accel"),
+                  ("max_lon_jerk", "max lon jerk"), ("max_jerk", "max jerk"))
+
+
+def safety_tables(experiments: dict[str, list[str]], runs: dict[str, dict],
+                  ks: list[int]) -> str:
+    """Markdown table of the safety means (models.safety) of every run, per K."""
+    seen, lines = set(), []
+    heads = ("method", "goal", "sampler", "N", "K") + tuple(h for _, h in SAFETY_COLUMNS)
+    lines += ["## safety (share of the K plans; comfort peaks in m/s^2, m/s^3, mean over "
+              "plans)", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+    for k in ks:
+        for keys in experiments.values():
+            for key in keys:
+                row = runs[f"{key}|{k}"]
+                if (key, k) in seen:
+                    continue
+                seen.add((key, k))
+                lines.append("| " + " | ".join(
+                    [_fmt(row.get(c)) for c in ("method", "goal", "sampler", "num_steps", "k")]
+                    + [_fmt(row.get(c)) for c, _ in SAFETY_COLUMNS]) + " |")
+    near = next((r for r in runs.values() if r.get("agent_near_path") is not None), None)
+    if near is not None:
+        lines += ["", f"Samples with an agent within 10 m of the logged ego path: "
+                      f"{round(near['agent_near_path'] * near['n'])} of {near['n']}."]
+    else:
+        lines += ["", "No safety columns: the features artifact predates the evaluation-only "
+                      "ground truth (rebuild it)."]
+    return "\n".join(lines)
+
+
+def safety_line(experiments: dict[str, list[str]], runs: dict[str, dict], k: int) -> str:
+    """One line: the collision / off-road / uncomfortable share of the plans of the main
+    experiment's runs (else every run), K = k."""
+    keys = experiments.get("main") or list(dict.fromkeys(x for v in experiments.values()
+                                                         for x in v))
+    rows = [runs[f"{key}|{k}"] for key in keys if f"{key}|{k}" in runs]
+    rows = [r for r in rows if r.get("collision_rate") is not None]
+    if not rows:
+        return "safety    no safety columns (the features artifact predates them: rebuild it)"
+    parts = [f"{r['method']} {r['collision_rate']:.3f}/{r['offroad_rate']:.3f}/"
+             f"{r['uncomfortable_rate']:.3f}" for r in rows]
+    near = rows[0]
+    return (f"safety    collision/off-road/uncomfortable share of the plans (K = {k}): "
+            + ", ".join(parts) + f"; {round(near['agent_near_path'] * near['n'])} of "
+            f"{near['n']} samples have an agent within 10 m of the logged path")
+
+
 def _maneuver_table(results: pl.DataFrame, k: int) -> str:
     by_man = (results.filter(pl.col("k") == k)
               .group_by("method", "goal", "sampler", "num_steps", "maneuver")
@@ -335,6 +404,8 @@ def _figures(out: Path, plan, summary, results: pl.DataFrame, arrays, index: pl.
         table: dict[str, dict[str, float]] = {}
         main = results.filter(pl.col("k") == k)
         for r in plan["main"]:
+            if r.method == "ground_truth":
+                continue
             sel = main.filter((pl.col("method") == r.method) & (pl.col("goal") == r.goal)
                               & (pl.col("num_steps") == r.num_steps))
             agg = sel.group_by("maneuver").agg(pl.col("min_ade").fill_nan(None).mean())
