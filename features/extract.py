@@ -36,7 +36,7 @@ import numpy as np
 
 from features.config import FUTURE_STEPS, HISTORY_STEPS, FeatureConfig
 from features.parked import LaneSegments, parked_flags
-from features.polylines import MapPolylines
+from features.polylines import KIND_BY_NAME, MapPolylines
 from features.schema import EVAL_ALL_M, EVAL_LANES, EVAL_ROAD_EDGES, MAP_CHANNELS, sample_arrays
 from womd_curation.curation import MAX_ABS_COORDINATE
 from womd_curation.scenario import ObjectType, Scenario
@@ -58,9 +58,8 @@ def _subset(p: MapPolylines, keep: np.ndarray) -> MapPolylines:
     """The features of `p` where `keep` (F,) is true."""
     idx = np.flatnonzero(keep)
     starts, ends = p.offsets[idx], p.offsets[idx + 1]
-    src = (np.concatenate([np.arange(a, b) for a, b in zip(starts, ends)]) if idx.size
-           else np.zeros(0, np.int64))
     offsets = np.concatenate([[0], np.cumsum(ends - starts)]).astype(np.int64)
+    src = np.repeat(starts - offsets[:-1], ends - starts) + np.arange(offsets[-1])
     return MapPolylines(p.features[idx], p.kind[idx], offsets, p.px[src], p.py[src],
                         p.attributes[idx])
 
@@ -111,10 +110,11 @@ class Scene:
     def eval_polylines(self) -> tuple[MapPolylines, MapPolylines]:
         """(drivable lanes: lane centres that are not bike lanes, road edges) for scoring."""
         sc = self.scenario
-        lanes = MapPolylines.build(sc.map_features, sc.signals, sc.current_time_index, ("lane",))
-        edges = MapPolylines.build(sc.map_features, sc.signals, sc.current_time_index,
-                                   ("road_edge",))
-        return _subset(lanes, lanes.attributes[:, _TYPE_CODE] != LANE_BIKE), edges
+        both = MapPolylines.build(sc.map_features, sc.signals, sc.current_time_index,
+                                  ("lane", "road_edge"))
+        lane = both.kind == KIND_BY_NAME["lane"]
+        return (_subset(both, lane & (both.attributes[:, _TYPE_CODE] != LANE_BIKE)),
+                _subset(both, both.kind == KIND_BY_NAME["road_edge"]))
 
     @cached_property
     def lanes(self) -> LaneSegments | None:

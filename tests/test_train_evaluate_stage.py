@@ -137,6 +137,15 @@ def test_evaluate_scores_in_metres_against_the_stored_future(trained, capsys):
                                     arrays["future"], arrays["future_valid"])
     np.testing.assert_allclose(cv["min_ade"].to_numpy(), expected["min_ade"], rtol=1e-9)
     np.testing.assert_allclose(cv["min_fde"].to_numpy(), expected["min_fde"], rtol=1e-9)
+    # The ground truth as a plan: no displacement error; every run has the safety columns.
+    gt = results.filter((pl.col("method") == "ground_truth") & (pl.col("k") == 20))
+    assert gt.height == n and (gt["min_ade"].fill_nan(0.0) == 0).all()
+    for col in ("collision_rate", "offroad_rate", "uncomfortable_rate", "collision_best",
+                "offroad_best", "agent_near_path"):
+        assert results[col].is_not_nan().all() and results[col].is_between(0, 1).all(), col
+    assert (results["agent_near_path"] == gt["agent_near_path"][0]).any()
+    tables = (d / "tables.md").read_text()
+    assert "## safety" in tables and "within 10 m of the logged ego path" in tables
     diffusion = results.filter(pl.col("method") == "diffusion")
     assert set(diffusion["goal"].unique()) == {"route", "endpoint", "none (goal dropout)",
                                                "none (zeroed embedding)"}
@@ -157,6 +166,26 @@ def test_evaluate_scores_in_metres_against_the_stored_future(trained, capsys):
     assert _run("run", "evaluate", "--artifacts", trained, "--set", "train.preset=demo",
                 "--set", "evaluate.sweep_steps=[2, 5]", "--set", "evaluate.num_steps=5") == 0
     assert "cache hit" in capsys.readouterr().out
+
+
+def test_evaluate_on_an_old_store_says_the_safety_columns_need_a_rebuild(trained, tmp_path,
+                                                                        capsys):
+    art = tmp_path / "art"
+    shutil.copytree(trained, art)
+    split = _only(art, "features")[0] / "samples.zarr" / "validation"
+    for arr in split.iterdir():                  # a schema-1 store: no evaluation-only arrays
+        if arr.name.startswith("eval_"):
+            shutil.rmtree(arr)
+    capsys.readouterr()
+    assert _run("run", "evaluate", "--artifacts", art, "--set", "train.preset=demo",
+                "--set", "evaluate.experiment=main", "--set", "evaluate.num_steps=2",
+                "--set", "evaluate.max_samples=4", "--no-progress") == 0
+    said = [x for x in capsys.readouterr().err.splitlines() if "safety columns" in x]
+    assert len(said) == 1 and "rebuilt features artifact" in said[0]
+    (d,) = [p for p in _only(art, "evaluate") if _manifest(p)["config"]["max_samples"] == 4]
+    results = pl.read_parquet(d / "results.parquet")
+    assert results["collision_rate"].is_nan().all() and results["min_ade"].is_finite().all()
+    assert "No safety columns" in (d / "tables.md").read_text()
 
 
 def test_evaluate_refuses_a_missing_model_and_the_testing_split(data, trained, capsys):
