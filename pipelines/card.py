@@ -38,6 +38,15 @@ _UNITS = {
     "goal_endpoint": "endpoint (x, y) in m",
     "future": f"steps current+1..current+{FUTURE_STEPS} at {STEP_S:g} s: (x, y) in m",
     "future_heading": "heading relative to the ego's current heading, rad in [-pi, pi)",
+    "eval_agents_future": "scoring only, never a model input: the logged future of each "
+                          "`agents` slot, (x, y) in m",
+    "eval_agents_future_heading": "scoring only: that future's heading relative to the ego's, "
+                                  "rad",
+    "eval_ego_size": "scoring only: the ego's (length, width) in m",
+    "eval_lanes": "scoring only: nearest drivable lane-centreline pieces, (x, y) in m",
+    "eval_road_edges": "scoring only: nearest road-edge pieces, (x, y) in m",
+    "eval_map_radius": "scoring only: (lanes, road edges) every piece nearer than this (m) "
+                       "is stored",
 }
 
 
