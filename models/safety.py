@@ -8,7 +8,8 @@ ego's size, drivable lanes and road edges); it is for scoring only, never a mode
 input. Entry point: :func:`safety_metrics` on :func:`eval_batch`'s tensors.
 
 - **Collision**: the ego's box (its stored length and width, centred on the planned
-  position, heading = the plan's direction of travel, see :func:`plan_heading`) overlaps
+  position, heading = the plan's direction of travel: the direction of the smoothed
+  velocity used for comfort, see :func:`plan_heading`) overlaps
   (separating-axis test, positive overlap area) the box of any agent of the scene at the same
   step where that agent's logged state is valid (its current length and width, its logged
   position and heading). Agents are replayed as logged (non-reactive), so a plan slower than
@@ -148,18 +149,35 @@ def inside_hull(points: Tensor, hull: Tensor) -> Tensor:
 # ---------------------------------------------------------------- heading and boxes
 
 
-def plan_heading(plans: Tensor, min_motion_m: float = 0.05) -> Tensor:
-    """Heading of the direction of travel (B, K, T) of plans (B, K, T, 2) starting at the
-    origin with heading 0: the direction of each step's displacement; a step moving less
-    than `min_motion_m` keeps the last heading of a real motion (0 before the first)."""
-    prev = torch.cat([torch.zeros_like(plans[..., :1, :]), plans[..., :-1, :]], dim=-2)
-    d = plans - prev
-    moving = torch.linalg.vector_norm(d, dim=-1) >= min_motion_m
-    raw = torch.atan2(d[..., 1], d[..., 0])
-    t = torch.arange(plans.shape[-2], device=plans.device).expand_as(raw)
+def _direction(vel: Tensor, min_motion_m: float) -> tuple[Tensor, Tensor]:
+    """Unit travel direction (hx, hy), each (..., S), of velocities vel (2, ..., S) (m/s):
+    the velocity's direction, held while slower than min_motion_m per step, (1, 0) (the
+    current heading in the ego frame) before any motion."""
+    speed = torch.linalg.vector_norm(vel, dim=0)
+    moving = speed * DT >= min_motion_m
+    t = torch.arange(speed.shape[-1], device=vel.device).expand_as(speed)
     last = torch.where(moving, t, torch.full_like(t, -1)).cummax(dim=-1).values
-    held = torch.gather(raw, -1, last.clamp(min=0))
-    return torch.where(last >= 0, held, torch.zeros_like(raw))
+    idx = last.clamp(min=0)
+    hx = torch.gather(vel[0] / speed.clamp(min=1e-9), -1, idx)
+    hy = torch.gather(vel[1] / speed.clamp(min=1e-9), -1, idx)
+    still = last < 0
+    return (torch.where(still, torch.ones_like(hx), hx),
+            torch.where(still, torch.zeros_like(hy), hy))
+
+
+def plan_heading(plans: Tensor, min_motion_m: float = 0.05, history: Tensor | None = None,
+                 window: int = 9) -> Tensor:
+    """Heading of the direction of travel (B, K, T) of plans (B, K, T, 2): the direction of
+    the Savitzky-Golay velocity (`window` steps, cubic) along `history` (B, H, 2) followed by
+    the plan (without history: the origin, the current position, then the plan), so that
+    10 Hz jitter of a plan does not spin its box; a step slower than `min_motion_m` per
+    0.1 s keeps the last heading of a real motion (0 before any)."""
+    if history is None:
+        history = torch.zeros(plans.shape[0], 1, 2, dtype=plans.dtype, device=plans.device)
+    series = torch.cat([history[:, None].expand(-1, plans.shape[1], -1, -1), plans], dim=-2)
+    vel = savgol_derivative(series.movedim(-1, 0), window, 3, 1)
+    hx, hy = _direction(vel, min_motion_m)
+    return torch.atan2(hy, hx)[..., history.shape[1]:]
 
 
 def boxes_overlap(c1: Tensor, h1: Tensor, size1: Tensor, c2: Tensor, h2: Tensor,
@@ -326,14 +344,19 @@ def savgol_derivative(y: Tensor, window: int, order: int, deriv: int, dt: float 
     return (windows[..., start, :] * rows).sum(-1) / dt ** deriv
 
 
-def _with_history(plans: Tensor, batch: Mapping[str, Tensor]) -> Tensor:
-    """(B, K, 11 + T, 2): the ego's history (invalid steps: the current velocity held
-    backwards) followed by the plans."""
+def ego_history_xy(batch: Mapping[str, Tensor]) -> Tensor:
+    """(B, 11, 2) the ego's logged positions, steps current-10 .. current (invalid steps:
+    the current velocity held backwards)."""
     hist = batch["ego_history"][..., :2]                              # (B, 11, 2)
     v0 = batch["ego_history"][:, -1, 4:6]                             # (B, 2)
-    back = torch.arange(-HISTORY + 1, 1, device=plans.device, dtype=plans.dtype) * DT
+    back = torch.arange(-HISTORY + 1, 1, device=hist.device, dtype=hist.dtype) * DT
     cv = back[None, :, None] * v0[:, None, :]
-    hist = torch.where(batch["ego_history_valid"][..., None], hist, cv)
+    return torch.where(batch["ego_history_valid"][..., None], hist, cv)
+
+
+def _with_history(plans: Tensor, batch: Mapping[str, Tensor]) -> Tensor:
+    """(B, K, 11 + T, 2): the ego's history followed by the plans."""
+    hist = ego_history_xy(batch).to(plans)
     return torch.cat([hist[:, None].expand(-1, plans.shape[1], -1, -1), plans], dim=-2)
 
 
@@ -348,18 +371,8 @@ def comfort(plans: Tensor, batch: Mapping[str, Tensor], plan_valid: Tensor,
     vel = savgol_derivative(xy, w, 3, 1)
     acc = savgol_derivative(xy, w, 3, 2)
     jerk = savgol_derivative(xy, w, 3, 3)
-    speed = torch.linalg.vector_norm(vel, dim=0)
-    # Travel direction: the velocity's, held while slower than min_motion_m per step.
-    moving = speed * DT >= config.min_motion_m
+    hx, hy = _direction(vel, config.min_motion_m)  # the travel direction
     s_len = series.shape[-2]
-    t = torch.arange(s_len, device=plans.device).expand_as(speed)
-    last = torch.where(moving, t, torch.full_like(t, -1)).cummax(dim=-1).values
-    idx = last.clamp(min=0)
-    hx = torch.gather(vel[0] / speed.clamp(min=1e-9), -1, idx)
-    hy = torch.gather(vel[1] / speed.clamp(min=1e-9), -1, idx)
-    still = last < 0  # no motion yet: the current heading, (1, 0) in the ego frame
-    hx = torch.where(still, torch.ones_like(hx), hx)
-    hy = torch.where(still, torch.zeros_like(hy), hy)
     lon = acc[0] * hx + acc[1] * hy
     lat = acc[1] * hx - acc[0] * hy
     lon_jerk = savgol_derivative(lon, w, 2, 1)
@@ -417,7 +430,8 @@ def safety_metrics(plans: Tensor | np.ndarray, batch: Mapping[str, Tensor],
     shape = plans.shape[:-1]
     valid = (torch.ones(shape, dtype=torch.bool, device=device) if plan_valid is None
              else torch.as_tensor(plan_valid, device=device).bool().expand(shape))
-    heading = plan_heading(plans, config.min_motion_m)
+    heading = plan_heading(plans, config.min_motion_m, ego_history_xy(batch).to(plans),
+                           config.savgol_window)
     hit = collisions(plans, heading, batch, valid)
     steps = torch.arange(shape[-1], device=device).expand(shape)
     first = torch.where(hit, steps, shape[-1]).amin(dim=-1)

@@ -74,6 +74,15 @@ def test_plan_heading_follows_travel_and_holds_when_stopped():
     assert bool((still == 0).all())             # never moved: the current heading
 
 
+def test_plan_heading_is_not_spun_by_jitter():
+    xy = _straight()                              # 1 m per step along x ...
+    xy[0, 0, :, 1] = 0.3 * (-1.0) ** np.arange(T)  # ... with +-0.3 m of 10 Hz jitter
+    raw = np.degrees(np.arctan2(np.diff(xy[0, 0, :, 1]), np.diff(xy[0, 0, :, 0])))
+    assert np.abs(raw).max() > 30                 # step by step it swings by > 30 deg
+    h = plan_heading(torch.from_numpy(xy))[0, 0]
+    assert float(h.abs().max()) < math.radians(12)
+
+
 # ---------------------------------------------------------------- scenes
 
 
