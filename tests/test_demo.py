@@ -14,6 +14,9 @@ def test_demo_runs_every_stage_and_summarises(tmp_path, capsys):
     assert len(list((tmp_path / "figures").glob("sample_*.png"))) == 6
     assert "## main" in out and "## sweep" in out and "## ablation" in out
     assert "constant_velocity" in out and "bc_mlp" in out and "none (goal dropout)" in out
+    safety = [x for x in out.splitlines() if x.startswith("safety    ")]
+    assert len(safety) == 1 and "ground_truth " in safety[0] and "diffusion " in safety[0]
+    assert "within 10 m of the logged path" in safety[0]
     for figure in ("fanout.png", "sampler_sweep.png", "error_by_maneuver.png", "loss_curve.png"):
         assert figure in out
     # a second run is all cache hits
