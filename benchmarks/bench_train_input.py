@@ -23,6 +23,12 @@ Paths:
   have, so `PYTHONPATH=/path/to/old/tree python benchmarks/bench_train_input.py --path
   legacy` measures an older tree.
 
+The current path also runs with the map spilled: above the memory bound, decompressed once
+into an unlinked uncompressed local file (`load_split_data(spill_dir=...)`, the train
+stage's `train.map_spill_dir`) and read through the page cache; here the file fits the page
+cache, so this is the rate of a spill the OS keeps in memory (one larger than memory reads
+from the disk: bounded by its random-read bandwidth, 43.5 KB per sample).
+
 Also printed: the store's raw map decompression rate (every map chunk read once, the
 decompression threads as set by `--threads`), the streamed path's ceiling.
 
@@ -151,9 +157,13 @@ def main() -> None:
         need = args.accel_tflops * 1e12 / fps
         step_s = BATCH / need          # what the accelerator takes per batch
         rows = []
-        for label, limit in (("map in memory", 64 << 30), ("map streamed", 0)):
+        kinds = [("map in memory", 64 << 30, None), ("map streamed", 0, None)]
+        if args.path == "current":
+            kinds.append(("map spilled to a local file", 0, tmp))
+        for label, limit, spill in kinds:
+            extra = {} if spill is None else {"spill_dir": spill}
             data = load_split_data(group, z, np.ones(n, bool), paper.num_map_polylines,
-                                   memory_limit_bytes=limit)
+                                   memory_limit_bytes=limit, **extra)
             runs: dict[str, list[float]] = {}
             for _ in range(args.repeats):
                 if args.path == "legacy":

@@ -19,6 +19,8 @@ current and the next group are in memory (2 x buffer_chunks chunks, each at most
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
@@ -48,6 +50,8 @@ class SplitData:
         num_map_polylines: polylines read (the P nearest; 0 = all).
         map_valid: (n, P) bool, always in memory (every rank needs the global batch's
             used map slots).
+        map_spilled: map_in_memory's map is a np.memmap of an uncompressed local spill file
+            (read through the page cache), not process memory.
     """
 
     small: dict[str, np.ndarray]
@@ -57,6 +61,7 @@ class SplitData:
     map_in_memory: tuple[np.ndarray, np.ndarray] | None
     num_map_polylines: int
     map_valid: np.ndarray
+    map_spilled: bool = False
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -77,28 +82,48 @@ def map_memory_budget(share: float = DEFAULT_MAP_MEMORY_SHARE, processes: int = 
 
 
 def load_split_data(group: zarr.Group, z_norm: np.ndarray, select: np.ndarray,
-                    num_map_polylines: int = 0, memory_limit_bytes: int | None = None
-                    ) -> SplitData:
+                    num_map_polylines: int = 0, memory_limit_bytes: int | None = None,
+                    spill_dir: str | os.PathLike | None = None) -> SplitData:
     """The rows where `select` (N,) is true of a store split, with their latents (N, 16).
-    The map is held in memory when it fits `memory_limit_bytes` (None: map_memory_budget())."""
+
+    The map is held in memory when it fits `memory_limit_bytes` (None: map_memory_budget());
+    else, with `spill_dir`, decompressed once into an unlinked uncompressed file there (a
+    np.memmap, read through the page cache; removed by the OS when the process ends, even
+    on kill -9) when the disk has room; else streamed by compressed chunks (MapReader)."""
     rows = np.flatnonzero(select)
     small = {n: np.asarray(group[n][...])[rows] for n in SMALL_ARRAYS}
     m = group["map"]
     p = num_map_polylines or m.shape[1]
-    nbytes = len(rows) * p * int(np.prod(m.shape[2:])) * m.dtype.itemsize
+    shape = (len(rows), p, *m.shape[2:])
+    nbytes = int(np.prod(shape, dtype=np.int64)) * m.dtype.itemsize
     limit = map_memory_budget() if memory_limit_bytes is None else memory_limit_bytes
     map_valid = gather_rows(group["map_valid"], rows, p)
-    in_memory = None
+    in_memory, spilled = None, False
     if nbytes <= limit:
         in_memory = (gather_rows(m, rows, p), map_valid)
+    elif spill_dir is not None and nbytes > 0 and _has_room(spill_dir, nbytes):
+        with tempfile.TemporaryFile(dir=spill_dir, prefix="map-spill-") as f:
+            f.truncate(nbytes)
+            spill = np.memmap(f, dtype=m.dtype, mode="r+", shape=shape)
+        in_memory, spilled = (gather_rows(m, rows, p, out=spill), map_valid), True
     return SplitData(small, np.asarray(z_norm, np.float32)[rows], rows, group, in_memory,
-                     num_map_polylines, map_valid)
+                     num_map_polylines, map_valid, spilled)
 
 
-def gather_rows(array: zarr.Array, rows: np.ndarray, p: int) -> np.ndarray:
+def _has_room(directory: str | os.PathLike, nbytes: int) -> bool:
+    """Whether `directory` has nbytes free with 10% to spare."""
+    try:
+        return shutil.disk_usage(directory).free > 1.1 * nbytes
+    except OSError:
+        return False
+
+
+def gather_rows(array: zarr.Array, rows: np.ndarray, p: int, out: np.ndarray | None = None
+                ) -> np.ndarray:
     """array[rows, :p] for sorted `rows`, read one store chunk at a time (peak memory: the
-    result + a chunk)."""
-    out = np.empty((len(rows), p, *array.shape[2:]), array.dtype)
+    result + a chunk), into `out` when given (e.g. a np.memmap)."""
+    if out is None:
+        out = np.empty((len(rows), p, *array.shape[2:]), array.dtype)
     step = int(array.chunks[0])
     for start in range(0, int(array.shape[0]), step):
         lo, hi = np.searchsorted(rows, [start, start + step])

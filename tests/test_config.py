@@ -33,7 +33,8 @@ PAPER = {
               "steps": 0, "batch_size": 0, "checkpoint_every": 0, "prediction": "preset",
               "latent_scale": 0.0, "metre_weighting": -1.0, "ema_decay": -1.0, "noise_draws": 0,
               "seed": 0, "precision": "auto", "compile": False, "prefetch": 2,
-              "map_memory_share": 0.5, "dist_timeout_s": 600.0, "complete_only": True,
+              "map_memory_share": 0.5, "map_spill_dir": "", "dist_timeout_s": 600.0,
+              "complete_only": True,
               "device": "auto", "selection": ""},
     "evaluate": {"experiment": "all", "split": "validation", "train_preset": "train", "k": 20,
                  "k_womd": 6, "sampler": "ddim", "num_steps": 100,
@@ -143,7 +144,7 @@ BAD = [
     (["train.lr=1"],
      "train.lr: unknown key; known keys: preset, model, goal, goal_dropout, steps, batch_size, "
      "checkpoint_every, prediction, latent_scale, metre_weighting, ema_decay, noise_draws, seed, precision, compile, prefetch, map_memory_share, "
-     "dist_timeout_s, complete_only, device, selection (from --set train.lr=1)"),
+     "map_spill_dir, dist_timeout_s, complete_only, device, selection (from --set train.lr=1)"),
     (["curate.min_displacement_m=abc"],
      "curate.min_displacement_m: expected a float, got string 'abc' "
      "(from --set curate.min_displacement_m=abc)"),

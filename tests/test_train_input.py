@@ -114,6 +114,23 @@ def test_map_bound_is_a_share_of_available_memory(root):
     assert held.map_in_memory is not None and streamed.map_in_memory is None
     np.testing.assert_array_equal(streamed.map_valid, held.map_valid)
     assert _data(root).map_in_memory is not None         # default: the budget, not 4 GiB
+    assert not held.map_spilled and not streamed.map_spilled
+
+
+def test_a_map_above_the_bound_is_spilled_to_an_unlinked_local_file(root, tmp_path):
+    group = zarr.open_group(root / "split", mode="r")
+    z = np.load(root / "z.npy")
+    select = np.arange(_ddp.N) % 3 != 1
+    held = load_split_data(group, z, select, 4, memory_limit_bytes=1 << 40)
+    spilled = load_split_data(group, z, select, 4, memory_limit_bytes=0, spill_dir=tmp_path)
+    assert spilled.map_spilled and isinstance(spilled.map_in_memory[0], np.memmap)
+    np.testing.assert_array_equal(spilled.map_in_memory[0], held.map_in_memory[0])
+    assert list(tmp_path.iterdir()) == []                # unlinked: nothing left behind
+    order = BatchOrder(held, 12, seed=1)
+    a, b = (InputPipeline(d, order, _ddp.MODEL) for d in (held, spilled))
+    for step in range(3):
+        x, y = a.host_batch(step), b.host_batch(step)
+        assert all(torch.equal(x.scene[k], y.scene[k]) for k in x.scene)
 
 
 def test_device_choices_on_cpu(root, tmp_path, monkeypatch):

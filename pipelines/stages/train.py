@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import logging
+import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -143,7 +144,7 @@ def _latents(ctx: RunContext, lat: Manifest, split: str) -> tuple[np.ndarray, np
 
 def load_data(ctx: RunContext, lat: Manifest, features: Manifest, split: str,
               model: ModelConfig, complete_only: bool, keep: np.ndarray | None = None,
-              map_budget: int | None = None):
+              map_budget: int | None = None, spill_dir: str | None = None):
     """(SplitData, number excluded as incomplete) of one split; ``keep``: (N,) bool, the
     samples of a selection (None: all); the map in memory when it fits `map_budget` bytes
     (None: models.data.map_memory_budget())."""
@@ -152,7 +153,7 @@ def load_data(ctx: RunContext, lat: Manifest, features: Manifest, split: str,
     select = complete if complete_only else np.ones(len(z), bool)
     keep = np.ones(len(z), bool) if keep is None else keep
     select = select & keep
-    data = load_split_data(group, z, select, model.num_map_polylines, map_budget)
+    data = load_split_data(group, z, select, model.num_map_polylines, map_budget, spill_dir)
     return data, int(keep.sum() - select.sum())  # excluded among the kept samples
 
 
@@ -264,14 +265,18 @@ def _fit(job: _Job, ckpt_dir: Path, on_metrics=None) -> _Fitted:
         raise StageError(f"{job.pca.ref} has {codec.n_components} components; the model "
                          f"expects {mcfg.latent_dim}")
     budget = map_memory_budget(job.section["map_memory_share"], place.local_world_size)
+    spill = job.section["map_spill_dir"]
+    spill = None if spill == "none" else (spill or tempfile.gettempdir())
     train, excluded = load_data(ctx, job.lat, job.features, TRAIN_SPLIT, mcfg,
                                 config["complete_only"],
-                                _keep(job.rows, TRAIN_SPLIT, job.features, True), budget)
+                                _keep(job.rows, TRAIN_SPLIT, job.features, True), budget,
+                                spill)
     if len(train) == 0:
         raise StageError(f"{job.features.ref}: zero training samples ({excluded} excluded as "
                          f"incomplete futures; set train.complete_only = false to use them)")
     val, val_excluded = (load_data(ctx, job.lat, job.features, VAL_SPLIT, mcfg, True,
-                                   _keep(job.rows, VAL_SPLIT, job.features, False), budget)
+                                   _keep(job.rows, VAL_SPLIT, job.features, False), budget,
+                                   spill)
                          if VAL_SPLIT in job.names and place.is_main else (None, 0))
     map_shape = samples.open_split(ctx.store, job.features, TRAIN_SPLIT)["map"].shape
     shapes = InputShapes(map_points=int(map_shape[2]), map_channels=int(map_shape[3]))
@@ -286,6 +291,7 @@ def _fit(job: _Job, ckpt_dir: Path, on_metrics=None) -> _Fitted:
                  "%d process(es)%s, map %s", mcfg.model, mcfg.goal, config["preset"],
                  n_params, len(train), excluded, 0 if val is None else len(val), job.device,
                  place.world_size, f" ({place.backend})" if place.enabled else "",
+                 "spilled to a local uncompressed file" if train.map_spilled else
                  "in memory" if train.map_in_memory is not None else "streamed")
     lineage = {"features": job.features.fingerprint, "latents": job.lat.fingerprint,
                "pca": job.pca.fingerprint}
@@ -336,7 +342,9 @@ def _train(job: _Job, writer: ArtifactWriter) -> dict:
             "resumed_from_step": result.resumed_from, "device": str(job.device),
             "world_size": place.world_size, "backend": place.backend,
             "precision": fitted.trainer.precision,
-            "map_in_memory": fitted.trainer.train.map_in_memory is not None}
+            "map_in_memory": fitted.trainer.train.map_in_memory is not None
+            and not fitted.trainer.train.map_spilled,
+            "map_spilled": fitted.trainer.train.map_spilled}
 
 
 def _figures(history: list[dict], out: Path, title: str) -> None:
