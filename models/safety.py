@@ -237,26 +237,29 @@ def _point_segment(p: Tensor, a: Tensor, b: Tensor) -> Tensor:
     return torch.linalg.vector_norm(p - a - t[..., None] * d, dim=-1)
 
 
+def _piece_circles(polylines: Tensor) -> tuple[Tensor, Tensor]:
+    """Bounding circles (centre (B, L, 2), radius (B, L)) of polylines (B, L, P, 2)."""
+    centre = 0.5 * (polylines.amin(dim=2) + polylines.amax(dim=2))
+    radius = torch.linalg.vector_norm(polylines - centre[:, :, None], dim=-1).amax(dim=-1)
+    return centre, radius
+
+
 def lane_distance(points: Tensor, polylines: Tensor, valid: Tensor, within: float) -> Tensor:
     """Distance (B, K, T) from points (B, K, T, 2) to the nearest valid polyline
     (B, L, P, 2) with valid (B, L), exact where it is <= `within`; elsewhere a value above
-    `within` (inf where there is no polyline).
+    `within` (inf where no polyline is that near).
 
-    Segments are only measured to the points that have one of their ends within `within` +
-    the segment's length (the others are farther than `within`)."""
-    a, b = polylines[:, :, :-1].flatten(1, 2), polylines[:, :, 1:].flatten(1, 2)   # (B, S, 2)
-    seg_ok = valid[:, :, None].expand(-1, -1, polylines.shape[2] - 1).flatten(1)
-    seg_len = torch.linalg.vector_norm(b - a, dim=-1)
-    flat = points.flatten(1, 2)                                                    # (B, Q, 2)
+    Only the polylines whose bounding circle comes within `within` of a point are measured
+    to it (segment by segment); the others are farther than `within`."""
+    centre, radius = _piece_circles(polylines)
+    flat = points.flatten(1, 2)                                                # (B, Q, 2)
+    near = torch.cdist(flat, centre) <= (radius + within)[:, None, :]           # (B, Q, L)
+    b, q, piece = (near & valid[:, None, :]).nonzero(as_tuple=True)
     out = torch.full(flat.shape[:2], torch.inf, dtype=points.dtype, device=points.device)
-    for i in range(flat.shape[0]):
-        end_d = torch.minimum(torch.cdist(flat[i], a[i]), torch.cdist(flat[i], b[i]))  # (Q, S)
-        end_d = torch.where(seg_ok[i][None], end_d, torch.inf)
-        out[i] = end_d.amin(-1)
-        j, k = (end_d <= within + seg_len[i][None]).nonzero(as_tuple=True)
-        if j.numel():
-            exact = _point_segment(flat[i, j], a[i, k], b[i, k])
-            out[i] = out[i].scatter_reduce(0, j, exact, reduce="amin")
+    if b.numel():
+        line = polylines[b, piece]                                             # (n, P, 2)
+        d = _point_segment(flat[b, q][:, None], line[:, :-1], line[:, 1:]).amin(-1)
+        out = out.flatten().scatter_reduce(0, b * flat.shape[1] + q, d, reduce="amin")
     return out.view(points.shape[:-1])
 
 
@@ -275,22 +278,20 @@ def segments_cross(p: Tensor, q: Tensor, a: Tensor, b: Tensor) -> Tensor:
 
 def _edge_crossings(plans: Tensor, edges: Tensor, valid: Tensor) -> Tensor:
     """(B, K, T) bool: the plan's step t (from the previous position) crosses a valid edge
-    segment. Only pairs whose midpoints are nearer than half their summed lengths can meet;
-    the exact test runs on those."""
-    a, b = edges[:, :, :-1].flatten(1, 2), edges[:, :, 1:].flatten(1, 2)    # (B, S, 2)
-    seg_ok = valid[:, :, None].expand(-1, -1, edges.shape[2] - 1).flatten(1)
+    segment. Only the edges whose bounding circle comes within half a step of the step's
+    midpoint can meet it; the exact test runs on those."""
     prev = torch.cat([torch.zeros_like(plans[..., :1, :]), plans[..., :-1, :]], dim=-2)
-    mid_p = (0.5 * (prev + plans)).flatten(1, 2)                          # (B, K*T, 2)
-    len_p = torch.linalg.vector_norm(plans - prev, dim=-1).flatten(1)
-    mid_e, len_e = 0.5 * (a + b), torch.linalg.vector_norm(b - a, dim=-1)
-    out = torch.zeros(mid_p.shape[:2], dtype=torch.bool, device=plans.device)
-    for i in range(plans.shape[0]):
-        near = torch.cdist(mid_p[i], mid_e[i]) <= 0.5 * (len_p[i][:, None] + len_e[i][None])
-        j, s = (near & seg_ok[i][None]).nonzero(as_tuple=True)
-        if j.numel():
-            hit = segments_cross(prev[i].flatten(0, 1)[j], plans[i].flatten(0, 1)[j],
-                                 a[i, s], b[i, s])
-            out[i, j[hit]] = True
+    p0, p1 = prev.flatten(1, 2), plans.flatten(1, 2)                         # (B, Q, 2)
+    centre, radius = _piece_circles(edges)
+    half = 0.5 * torch.linalg.vector_norm(p1 - p0, dim=-1)                   # (B, Q)
+    near = torch.cdist(0.5 * (p0 + p1), centre) <= radius[:, None, :] + half[..., None]
+    b, q, piece = (near & valid[:, None, :]).nonzero(as_tuple=True)
+    out = torch.zeros(p0.shape[:2], dtype=torch.bool, device=plans.device)
+    if b.numel():
+        line = edges[b, piece]                                               # (n, P, 2)
+        hit = segments_cross(p0[b, q][:, None], p1[b, q][:, None], line[:, :-1],
+                             line[:, 1:]).any(-1)
+        out[b[hit], q[hit]] = True
     return out.view(plans.shape[:-1])
 
 

@@ -349,3 +349,30 @@ def test_changing_the_eval_only_arrays_changes_no_prediction():
         assert any(not np.array_equal(m1[4][c], m2[4][c], equal_nan=True)
                    for c in ("collision_rate", "offroad_rate", "agent_near_path",
                              "offroad_unknown"))
+
+
+def test_pruned_map_queries_equal_brute_force():
+    """lane_distance and the edge crossings measure only nearby pieces: the same answers as
+    every point against every segment, on random polylines."""
+    from models.safety import _edge_crossings, _point_segment, lane_distance, segments_cross
+    g = torch.Generator().manual_seed(0)
+    b, n_lines, p = 3, 20, 10
+    lines = (torch.randn(b, n_lines, 1, 2, generator=g, dtype=torch.float64) * 30
+             + torch.randn(b, n_lines, p, 2, generator=g, dtype=torch.float64).cumsum(2) * 2)
+    valid = torch.rand(b, n_lines, generator=g) < 0.8
+    s0, s1 = lines[:, :, :-1], lines[:, :, 1:]
+    pts = torch.randn(b, 4, T, 2, generator=g, dtype=torch.float64) * 30
+    brute = _point_segment(pts[..., None, None, :], s0[:, None, None], s1[:, None, None])
+    brute = torch.where(valid[:, None, None, :, None], brute, torch.inf).flatten(-2).amin(-1)
+    got = lane_distance(pts, lines, valid, 1.85)
+    close = brute <= 1.85
+    assert int(close.sum()) > 20
+    torch.testing.assert_close(got[close], brute[close])
+    assert bool((got[~close] > 1.85).all())
+    plans = torch.randn(b, 4, T, 2, generator=g, dtype=torch.float64).cumsum(2) * 3
+    prev = torch.cat([torch.zeros_like(plans[..., :1, :]), plans[..., :-1, :]], dim=-2)
+    brute_x = segments_cross(prev[..., None, None, :], plans[..., None, None, :],
+                             s0[:, None, None], s1[:, None, None])
+    brute_x = (brute_x & valid[:, None, None, :, None]).flatten(-2).any(-1)
+    assert int(brute_x.sum()) > 20
+    assert torch.equal(_edge_crossings(plans, lines, valid), brute_x)
