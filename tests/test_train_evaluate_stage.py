@@ -172,14 +172,17 @@ def test_evaluate_on_an_old_store_says_the_safety_columns_need_a_rebuild(trained
                                                                         capsys):
     art = tmp_path / "art"
     shutil.copytree(trained, art)
-    split = _only(art, "features")[0] / "samples.zarr" / "validation"
-    for arr in split.iterdir():                  # a schema-1 store: no evaluation-only arrays
-        if arr.name.startswith("eval_"):
-            shutil.rmtree(arr)
+    for split in (_only(art, "features")[0] / "samples.zarr").iterdir():
+        for arr in (split.iterdir() if split.is_dir() else ()):  # a schema-1 store: no
+            if arr.name.startswith("eval_"):                      # evaluation-only arrays
+                shutil.rmtree(arr)
+    # It still trains (training reads the model inputs only) ...
+    assert _run("run", "train", "--artifacts", art, *TRAIN, "--set", "train.seed=1") == 0
     capsys.readouterr()
     assert _run("run", "evaluate", "--artifacts", art, "--set", "train.preset=demo",
                 "--set", "evaluate.experiment=main", "--set", "evaluate.num_steps=2",
                 "--set", "evaluate.max_samples=4", "--no-progress") == 0
+    # ... and evaluate says, in one line, what the safety columns need.
     said = [x for x in capsys.readouterr().err.splitlines() if "safety columns" in x]
     assert len(said) == 1 and "rebuilt features artifact" in said[0]
     (d,) = [p for p in _only(art, "evaluate") if _manifest(p)["config"]["max_samples"] == 4]

@@ -1,7 +1,8 @@
 """`pipelines run evaluate`: the paper's experiments on a split with ground truth.
 
 Experiments (`evaluate.experiment`):
-    main      constant velocity, BC-MLP, diffusion with the route goal (DDIM, N, K)
+    main      the ground truth (the safety floor), constant velocity, BC-MLP, diffusion with
+              the route goal (DDIM, N, K)
     sweep     the route model with DDIM N in `sweep_steps`: accuracy and time per scene
     ablation  no goal (the route model's goal-dropout path, and its goal embedding zeroed),
               the endpoint model, the route model
@@ -9,7 +10,8 @@ Experiments (`evaluate.experiment`):
 
 The models are the newest train artifacts of each kind on the same latents artifact and
 with `evaluate.train_preset`. Outputs: `results.parquet` (one row per sample x run x K:
-every metric, the maneuver, wall time per scene), `summary.json`, `tables.md`, and the
+every metric, the safety columns of models.safety (NaN on a features artifact without the
+evaluation-only arrays), the maneuver, wall time per scene), `summary.json`, `tables.md`, and the
 figures `fanout.png`, `sampler_sweep.png`, `error_by_maneuver.png`.
 """
 
