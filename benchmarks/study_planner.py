@@ -61,7 +61,7 @@ SAMPLERS: dict[str, dict[str, object]] = {
     "N=20": {"num_steps": 20}, "N=50": {"num_steps": 50}, "N=100": {"num_steps": 100},
     "N=200": {"num_steps": 200}, "N=100 unclipped": {"clip_sample": False},
     "noise x0.8": {"noise_scale": 0.8}, "noise x0.6": {"noise_scale": 0.6},
-    "guidance 0.5": {"guidance": 0.5}, "guidance 1": {"guidance": 1.0},
+    "cfg 0.5": {"cfg_weight": 0.5}, "cfg 1": {"cfg_weight": 1.0},
     "noise x0.5": {"noise_scale": 0.5}, "noise x0.4": {"noise_scale": 0.4},
     "noise x0.6 N=20": {"noise_scale": 0.6, "num_steps": 20},
     "noise x0.6 N=50": {"noise_scale": 0.6, "num_steps": 50},
@@ -92,7 +92,7 @@ def score(ctx: RunContext, manifest, arrays: dict, k: int, seed: int, **options)
         planner = Planner(model, codec, clip_sample=bool(options.get("clip_sample", True)))
         predict = diffusion_predict(planner, k, int(options.get("num_steps", 100)), seed,
                                     noise_scale=float(options.get("noise_scale", 1.0)),
-                                    guidance=float(options.get("guidance", 0.0)))
+                                    cfg_weight=float(options.get("cfg_weight", 0.0)))
     metrics, times, _ = evaluate(predict, arrays, cfg.goal, cfg.num_map_polylines, [k])
     row = {c: float(np.nanmean(metrics[k][c])) for c in COLUMNS}
     row["ms_per_scene"] = 1e3 * float(times.mean())

@@ -10,7 +10,8 @@ Every step of :class:`latent.codec.TrajectoryCodec` is affine, so each direction
 keeps float32 rounding relative to the deviation from the mean, not to the position).
 ``dec_offset`` is the decoded trajectory of ``z_norm = 0``. The maps are registered buffers
 (``.to(device)``, ``state_dict`` see them); inputs are cast to the module's dtype; gradients
-flow through :meth:`TorchTrajectoryCodec.encode` and :meth:`TorchTrajectoryCodec.decode`.
+flow through :meth:`TorchTrajectoryCodec.encode` and :meth:`TorchTrajectoryCodec.decode`
+(cost guidance differentiates costs of decoded plans with respect to z_norm through it).
 
 Precision: in float64 the module agrees with the numpy codec to ~1e-13. In float32 the floor
 is float32 itself: on trajectories reaching ~200 m, decode agrees to ~5e-5 m (a few ulps of
@@ -118,6 +119,12 @@ class TorchTrajectoryCodec(nn.Module):
             raise ValueError(f"expected (..., {self.n_components}), got {tuple(z_norm.shape)}")
         x = z_norm.to(self.dec_matrix.dtype) @ self.dec_matrix + self.dec_offset
         return x.reshape(*z_norm.shape[:-1], FUTURE_STEPS, 2)
+
+    def decode_delta(self, dz_norm: Tensor) -> Tensor:
+        """How far a change of z_norm ``(..., k)`` moves the decoded trajectory: metres
+        ``(..., 80, 2)`` (the decode map's linear part, without the offset)."""
+        x = dz_norm.to(self.dec_matrix.dtype) @ self.dec_matrix
+        return x.reshape(*dz_norm.shape[:-1], FUTURE_STEPS, 2)
 
     def reconstruct(self, future: Tensor) -> Tensor:
         """``decode(encode(future))``, ``(..., 80, 2)``."""

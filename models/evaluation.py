@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from models.baselines import constant_velocity_from_history
+from models.guidance import GuidanceConfig
 from models.inputs import SCENE_ARRAYS, scene_batch
 from models.metrics import displacement_metrics, spread_metrics, womd_metrics
 from models.networks import BCMLP
@@ -55,12 +56,23 @@ def bc_predict(model: BCMLP, goal_mode: str = "use") -> Predict:
 
 def diffusion_predict(planner: Planner, k: int, num_steps: int | None, seed: int,
                       goal_mode: str = "use", noise_scale: float = 1.0,
-                      guidance: float = 0.0) -> Predict:
-    """Samples K futures; the noise of a batch is seeded with seed + its first row."""
+                      cfg_weight: float = 0.0, guidance: GuidanceConfig | None = None,
+                      goal: str = "route") -> Predict:
+    """Samples K futures; the noise of a batch is seeded with seed + its first row.
+
+    guidance: cost guidance; its costs are bound to the batch's scenes with every stored map
+    polyline (the model may read fewer) and the `goal` kind's goal points.
+    """
     def predict(batch: dict[str, Tensor], arrays: Mapping[str, np.ndarray],
                 start: int) -> np.ndarray:
+        terms, schedule = [], None
+        if guidance is not None:
+            rows = slice(start, start + batch["ego_history"].shape[0])
+            scene = scene_batch(arrays, rows, goal, 0, planner.device)
+            terms, schedule = guidance.terms(scene), guidance.schedule
         out = planner.sample(batch, k=k, num_steps=num_steps, seed=seed + start,
-                             goal_mode=goal_mode, noise_scale=noise_scale, guidance=guidance)
+                             goal_mode=goal_mode, noise_scale=noise_scale,
+                             cfg_weight=cfg_weight, guidance=terms, guidance_schedule=schedule)
         return out.cpu().double().numpy()
     return predict
 

@@ -16,10 +16,15 @@ sqrt(1 - alpha_bar) z0) or "x0"; every step turns it into the pair (z0, eps) fir
 epsilon, z0 = (z_t - sqrt(1 - alpha_bar) eps) / sqrt(alpha_bar) divides the model's error by
 sqrt(alpha_bar) ~ 1e-4 at t = T - 1 of the cosine schedule (T = 500): only clipping keeps it
 finite. With v or x0, z0 is a bounded function of the output at every t.
+
+``step(..., guide=f)`` replaces the predicted z0 by f(z0) (after clipping, clipped again) and
+makes eps consistent with it, so the step goes from z_t towards the guided z0 (cost guidance,
+see `models.guidance`); without `guide` the step is unchanged.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +34,7 @@ from torch import Tensor
 from models.config import PREDICTIONS
 
 SPACINGS = ("trailing", "leading")
+Guide = Callable[[Tensor], Tensor]
 
 
 @dataclass(frozen=True)
@@ -85,8 +91,10 @@ class _Sampler:
         self._prev = dict(zip(ts, ts[1:] + [-1]))
 
     def _predict_z0(self, output: Tensor, t_ab: float, sample: Tensor, prediction: str,
-                    clip: bool, clip_range: float) -> tuple[Tensor, Tensor]:
-        """(z0, eps) from the model output; eps is made consistent with a clipped z0."""
+                    clip: bool, clip_range: float, guide: Guide | None = None
+                    ) -> tuple[Tensor, Tensor]:
+        """(z0, eps) from the model output; eps is made consistent with a clipped or guided
+        z0."""
         a, b = t_ab ** 0.5, (1 - t_ab) ** 0.5
         if prediction == "epsilon":
             z0, eps = (sample - b * output) / a, output
@@ -97,6 +105,11 @@ class _Sampler:
             eps = (sample - a * z0) / b
         if clip:
             z0 = z0.clamp(-clip_range, clip_range)
+            eps = (sample - a * z0) / b
+        if guide is not None:
+            z0 = guide(z0)
+            if clip:
+                z0 = z0.clamp(-clip_range, clip_range)
             eps = (sample - a * z0) / b
         return z0, eps
 
@@ -123,12 +136,13 @@ class DDIMSampler(_Sampler):
         self._set(steps)
 
     def step(self, model_output: Tensor, timestep: int, sample: Tensor,
-             generator: torch.Generator | None = None) -> Tensor:
-        """z_{t_prev} from z_t = sample and the model's output (noise, v or z0)."""
+             generator: torch.Generator | None = None, guide: Guide | None = None) -> Tensor:
+        """z_{t_prev} from z_t = sample and the model's output (noise, v or z0); `guide`
+        maps the predicted z0 to the guided one."""
         c = self.config
         ab, ab_prev = self._alpha_bars(timestep)
         z0, eps = self._predict_z0(model_output, ab, sample, c.prediction, c.clip_sample,
-                                   c.clip_range)
+                                   c.clip_range, guide)
         sigma = c.eta * ((1 - ab_prev) / (1 - ab) * (1 - ab / ab_prev)) ** 0.5
         direction = max(1 - ab_prev - sigma ** 2, 0.0) ** 0.5 * eps
         prev = ab_prev ** 0.5 * z0 + direction
@@ -153,12 +167,12 @@ class DDPMSampler(_Sampler):
         self._set(np.arange(t - 1, -1, -1))
 
     def step(self, model_output: Tensor, timestep: int, sample: Tensor,
-             generator: torch.Generator | None = None) -> Tensor:
+             generator: torch.Generator | None = None, guide: Guide | None = None) -> Tensor:
         c = self.config
         ab, ab_prev = self._alpha_bars(timestep)
         beta = 1 - ab / ab_prev
         z0, _ = self._predict_z0(model_output, ab, sample, c.prediction, c.clip_sample,
-                                 c.clip_range)
+                                 c.clip_range, guide)
         mean = (ab_prev ** 0.5 * beta / (1 - ab)) * z0 \
             + ((1 - beta) ** 0.5 * (1 - ab_prev) / (1 - ab)) * sample
         if int(timestep) == 0:

@@ -88,11 +88,15 @@ CONSTRAINTS: dict[str, dict[str, Any]] = {
     "evaluate.sweep_steps": {"min": 1, "min_len": 1},
     "evaluate.eta": {"min": 0.0},
     "evaluate.init_noise_scale": {"above": 0.0},
-    "evaluate.guidance_weight": {"min": 0.0},
+    "evaluate.cfg_weight": {"min": 0.0},
     "evaluate.batch_scenes": {"min": 1},
     "evaluate.max_samples": {"min": 0},
     "evaluate.fanout_scenes": {"min": 0},
 }
+
+# Keys that were renamed: using the old name is an error that names the new one.
+RENAMED = {"evaluate.guidance_weight": "evaluate.cfg_weight (classifier-free goal guidance; "
+                                       "cost guidance is evaluate.guidance_*)"}
 
 _TYPE_NAMES = {bool: "boolean", int: "integer", float: "float", str: "string",
                list: "array", dict: "table"}
@@ -175,6 +179,8 @@ def check_value(stage: str, key: str, value: Any, source: str = "value") -> Any:
         raise _unknown_stage(stage, known, source)
     section = known[stage]
     name = f"{stage}.{key}"
+    if key not in section and name in RENAMED:
+        raise ConfigError(f"{name}: renamed to {RENAMED[name]} ({source})")
     if key not in section:
         close = difflib.get_close_matches(key, list(section), n=1)
         if close:

@@ -99,10 +99,11 @@ def _predictor(store: ArtifactStore, evaluate: Manifest, variant: str, device: t
     num_steps = (config["num_steps"] if config["sampler"] == "ddim"
                  else mcfg["num_train_timesteps"])
     planner = Planner(model, codec, config["sampler"], config["eta"], config["clip_sample"])
-    # .get: evaluate artifacts written before these options sampled with 1.0 and 0.0
+    # .get: evaluate artifacts written before these options sampled with 1.0 and 0.0;
+    # cfg_weight was called guidance_weight before cost guidance
     return (diffusion_predict(planner, config["k"], num_steps, config["seed"], "use",
                               config.get("init_noise_scale", 1.0),
-                              config.get("guidance_weight", 0.0)),
+                              config.get("cfg_weight", config.get("guidance_weight", 0.0))),
             mcfg["goal"], mcfg["num_map_polylines"], config["k_womd"])
 
 

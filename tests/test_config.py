@@ -39,7 +39,7 @@ PAPER = {
     "evaluate": {"experiment": "all", "split": "validation", "train_preset": "train", "k": 20,
                  "k_womd": 6, "sampler": "ddim", "num_steps": 100,
                  "sweep_steps": [10, 20, 50, 100, 200], "eta": 0.0, "clip_sample": True,
-                 "init_noise_scale": 0.8, "guidance_weight": 0.0, "seed": 0,
+                 "init_noise_scale": 0.8, "cfg_weight": 0.0, "seed": 0,
                  "batch_scenes": 64, "max_samples": 0, "fanout_scenes": 3, "selection": ""},
 }
 

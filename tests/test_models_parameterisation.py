@@ -142,13 +142,13 @@ def test_latent_scale_clips_in_z_norm_units(tcodec):
     torch.testing.assert_close(z, torch.ones_like(z))
 
 
-def test_guidance_and_noise_scale_are_the_formulas(tcodec):
+def test_cfg_weight_and_noise_scale_are_the_formulas(tcodec):
     arrays = store_arrays(2, seed=4)
     model = _model(replace(TINY, prediction="v"), arrays)
     batch = scene_batch(arrays, slice(None), "route")
     planner = Planner(model, tcodec, clip_sample=False)
     k, steps, w, scale = 3, 6, 1.5, 0.7
-    got = planner.sample_latents(batch, k=k, num_steps=steps, seed=9, guidance=w,
+    got = planner.sample_latents(batch, k=k, num_steps=steps, seed=9, cfg_weight=w,
                                  noise_scale=scale)
     sampler = DDIMSampler(model.schedule.alphas_cumprod,
                           DDIMConfig(clip_sample=False, prediction="v"))
@@ -164,7 +164,7 @@ def test_guidance_and_noise_scale_are_the_formulas(tcodec):
             z = sampler.step(out, int(t), z, g)
     torch.testing.assert_close(got.reshape(2 * k, 16), z, rtol=1e-4, atol=1e-5)
     plain = planner.sample_latents(batch, k=k, num_steps=steps, seed=9)
-    zero_w = planner.sample_latents(batch, k=k, num_steps=steps, seed=9, guidance=0.0)
+    zero_w = planner.sample_latents(batch, k=k, num_steps=steps, seed=9, cfg_weight=0.0)
     torch.testing.assert_close(plain, zero_w, rtol=0, atol=0)
 
 

@@ -195,7 +195,7 @@ def _predictor(run: RunSpec, loaded: dict[str, Any], config: dict[str, Any]) -> 
     planner = Planner(model, codec, run.sampler, config["eta"], config["clip_sample"])
     return diffusion_predict(planner, config["k"], run.num_steps, config["seed"],
                              run.goal_mode, config["init_noise_scale"],
-                             config["guidance_weight"])
+                             config["cfg_weight"])
 
 
 def _load_models(ctx: RunContext, models: dict[str, Manifest], device: torch.device

@@ -1,0 +1,334 @@
+"""Differentiable planning costs for guided sampling, evaluated on plans in metres.
+
+A cost is bound to a batch of B scenes and maps plans (B, K, 80, 2) (metres, ego frame, future
+steps +0.1 .. +8 s) to one value per plan (B, K); it is differentiable in the plan. Each uses
+only what a planner knows at the current step (the scene batch of `models.inputs`):
+
+    collision   the ego's footprint (3 discs along its direction of travel) against the other
+                agents' boxes, the agents moved at **constant velocity** from their current
+                state (the store holds only the agents' current state, so no turn rate can be
+                estimated; yaw is held): sum over steps and agents of
+                relu(r + margin - signed distance)^2 * dt  [m^2 s]
+    offroad     the distance of each waypoint to the nearest drivable lane centreline segment
+                (lanes that are not bike lanes): sum of relu(d - half lane width)^2 * dt
+    route       the goal points (route: +1..+5 s, endpoint: +8 s; the planner's own goal
+                input): sum of relu(|x(t_g) - g| - tolerance)^2 over the valid goal points
+    comfort     longitudinal / lateral acceleration and jerk by finite differences at 10 Hz
+                (the ego's last two positions prepended), beyond nuPlan's comfort
+                limits: sum of relu(excess)^2 * dt
+
+Never the ground-truth futures: the store's `future*` arrays (and any evaluation-only agent
+futures) are not part of the scene batch the costs are built from.
+
+    config = GuidanceConfig(collision=1.0, offroad=1.0)
+    terms = config.terms(scene)              # [(cost, weight), ...] for Planner.sample
+    plans = planner.sample(batch, k=20, guidance=terms, guidance_schedule=config.schedule)
+
+To keep the compute bounded, collision looks at the `max_agents` agents nearest each scene's
+plans and off-road at the `max_segments` lane segments nearest them (selected without
+gradient at every evaluation).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Protocol
+
+import torch
+from torch import Tensor
+
+DT = 0.1                       # seconds between future steps
+MAP_X, MAP_Y, MAP_IS_LANE, MAP_TYPE = 0, 1, 4, 11
+LANE_BIKE = 3                  # LaneType.BIKE_LANE: not drivable
+AGENT_X, AGENT_VX, AGENT_COS, AGENT_LEN = 0, 2, 4, 6
+_BIG = 1e6
+
+
+class Cost(Protocol):
+    """plans (B, K, T, 2) metres -> (B, K) cost, differentiable in the plans."""
+
+    def __call__(self, plans: Tensor) -> Tensor: ...
+
+
+Terms = Sequence[tuple[Cost, float]]
+
+
+@dataclass(frozen=True)
+class GuidanceSchedule:
+    """How the costs' gradient steers the sampler (see `Planner.sample`).
+
+    At each of the last `active_fraction` of the DDIM steps, the predicted z0 takes
+    `inner_steps` gradient steps z0 <- z0 - step_size * grad_z0 sum_j w_j J_j(decode(z0)),
+    each capped so that no waypoint moves more than `max_step_m`; the sampler then steps from
+    z_t towards the guided z0.
+    """
+
+    step_size: float = 0.05
+    inner_steps: int = 1
+    active_fraction: float = 0.5
+    max_step_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.step_size < 0 or self.inner_steps < 1 or self.max_step_m <= 0:
+            raise ValueError("step_size >= 0, inner_steps >= 1 and max_step_m > 0 required")
+        if not 0.0 <= self.active_fraction <= 1.0:
+            raise ValueError(f"active_fraction must be in [0, 1], got {self.active_fraction}")
+
+    def active(self, index: int, num_steps: int) -> bool:
+        """Whether DDIM step `index` (0 = the first, noisiest) is guided."""
+        return index >= num_steps - round(self.active_fraction * num_steps)
+
+
+@dataclass(frozen=True)
+class ComfortLimits:
+    """nuPlan's comfort thresholds (ego_is_comfortable): m/s^2 and m/s^3."""
+
+    max_lon_accel: float = 2.40
+    min_lon_accel: float = -4.05
+    max_abs_lat_accel: float = 4.89
+    max_abs_jerk: float = 8.37
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    """Weights of the four costs and their geometry; `scale` multiplies every weight (the
+    guidance weight w of the trade-off curve). A weight of 0 leaves that cost out."""
+
+    collision: float = 1.0
+    offroad: float = 1.0
+    route: float = 0.0
+    comfort: float = 0.0
+    scale: float = 1.0
+    ego_length_m: float = 4.8
+    ego_width_m: float = 2.0
+    collision_margin_m: float = 0.3
+    max_agents: int = 8
+    half_lane_width_m: float = 1.75
+    max_segments: int = 64
+    route_tolerance_m: float = 0.5
+    comfort_limits: ComfortLimits = ComfortLimits()
+    schedule: GuidanceSchedule = field(default_factory=GuidanceSchedule)
+
+    def scaled(self, scale: float) -> GuidanceConfig:
+        return replace(self, scale=scale)
+
+    def terms(self, scene: Mapping[str, Tensor]) -> list[tuple[Cost, float]]:
+        """[(cost bound to `scene`, weight)] for the costs with a non-zero weight."""
+        built = {
+            "collision": lambda: CollisionCost(scene, self.ego_length_m, self.ego_width_m,
+                                               self.collision_margin_m, self.max_agents),
+            "offroad": lambda: OffroadCost(scene, self.half_lane_width_m, self.max_segments),
+            "route": lambda: RouteCost(scene, self.route_tolerance_m),
+            "comfort": lambda: ComfortCost(scene, self.comfort_limits),
+        }
+        return [(make(), getattr(self, name) * self.scale) for name, make in built.items()
+                if getattr(self, name) * self.scale != 0]
+
+
+def total_cost(terms: Terms, plans: Tensor) -> Tensor:
+    """sum_j w_j J_j(plans): (B, K)."""
+    return sum((w * cost(plans) for cost, w in terms), torch.zeros(plans.shape[:2],
+                                                                   dtype=plans.dtype,
+                                                                   device=plans.device))
+
+
+def _times(steps: int, like: Tensor) -> Tensor:
+    return torch.arange(1, steps + 1, dtype=like.dtype, device=like.device) * DT
+
+
+def travel_direction(plans: Tensor, floor_m: float = 0.05) -> Tensor:
+    """Unit direction of travel (B, K, T, 2): the step from the previous waypoint (the first
+    from the current position, the origin) plus `floor_m` along the current heading (+x), so a
+    stopped plan keeps the current heading instead of an undefined one."""
+    prev = torch.cat([torch.zeros_like(plans[..., :1, :]), plans[..., :-1, :]], dim=-2)
+    step = plans - prev
+    step = step + torch.tensor([floor_m, 0.0], dtype=plans.dtype, device=plans.device)
+    return step / step.norm(dim=-1, keepdim=True)
+
+
+def box_signed_distance(points: Tensor, centre: Tensor, cos_sin: Tensor, half: Tensor) -> Tensor:
+    """Signed distance of points (..., 2) to oriented boxes (centre (..., 2), heading as
+    (cos, sin) (..., 2), half extents (..., 2)); negative inside. Broadcasts."""
+    d = points - centre
+    c, s = cos_sin[..., 0], cos_sin[..., 1]
+    local = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+    q = local.abs() - half
+    outside = (q.clamp(min=0).square().sum(-1) + 1e-12).sqrt()
+    inside = q.max(dim=-1).values.clamp(max=0)
+    return outside + inside
+
+
+class CollisionCost:
+    """Soft collision of the ego's footprint with the agents' constant-velocity futures.
+
+    The ego is `discs` discs of radius sqrt((L / 2n)^2 + (W / 2)^2) centred along its
+    direction of travel (they cover the L x W box); an agent is its oriented box at
+    p + v t with its current yaw. Cost per plan: sum over steps, agents and discs of
+    relu(r + margin - signed distance)^2 * dt.
+    """
+
+    def __init__(self, scene: Mapping[str, Tensor], ego_length_m: float = 4.8,
+                 ego_width_m: float = 2.0, margin_m: float = 0.3, max_agents: int = 8,
+                 discs: int = 3) -> None:
+        agents = scene["agents"]                                          # (B, A, 11)
+        steps = _times(80, agents)                                        # (T,)
+        pos = agents[..., None, AGENT_X:AGENT_X + 2] \
+            + agents[..., None, AGENT_VX:AGENT_VX + 2] * steps[:, None]   # (B, A, T, 2)
+        self.pos = pos.transpose(1, 2)                                    # (B, T, A, 2)
+        self.cos_sin = agents[..., AGENT_COS:AGENT_COS + 2]               # (B, A, 2)
+        self.half = agents[..., AGENT_LEN:AGENT_LEN + 2] / 2              # (B, A, 2)
+        self.valid = scene["agents_valid"]                                # (B, A)
+        self.max_agents = max_agents
+        self.margin = margin_m
+        self.radius = ((ego_length_m / (2 * discs)) ** 2 + (ego_width_m / 2) ** 2) ** 0.5
+        self.offsets = (torch.arange(discs, dtype=agents.dtype, device=agents.device)
+                        - (discs - 1) / 2) * (ego_length_m / discs)       # (D,)
+
+    def _nearest(self, plans: Tensor) -> Tensor:
+        """Indices (B, M) of the agents that come nearest any of the scene's plans."""
+        with torch.no_grad():
+            d = (plans[:, :, :, None] - self.pos[:, None]).norm(dim=-1)  # (B, K, T, A)
+            d = d.amin(dim=(1, 2)).masked_fill(~self.valid, _BIG)
+        m = min(self.max_agents, d.shape[1])
+        return d.topk(m, dim=1, largest=False).indices
+
+    def __call__(self, plans: Tensor) -> Tensor:
+        b = plans.shape[0]
+        if self.valid.shape[1] == 0:
+            return plans.new_zeros(plans.shape[:2])
+        idx = self._nearest(plans)                                        # (B, M)
+        rows = torch.arange(b, device=plans.device)[:, None]
+        pos = self.pos.gather(2, idx[:, None, :, None].expand(-1, self.pos.shape[1], -1, 2))
+        cos_sin, half = self.cos_sin[rows, idx], self.half[rows, idx]     # (B, M, 2)
+        valid = self.valid[rows, idx]                                     # (B, M)
+        direction = travel_direction(plans)                               # (B, K, T, 2)
+        discs = plans[..., None, :] + self.offsets[:, None] * direction[..., None, :]
+        sd = box_signed_distance(discs[:, :, :, None],                    # (B, K, T, M, D)
+                                 pos[:, None, :, :, None], cos_sin[:, None, None, :, None],
+                                 half[:, None, None, :, None])
+        pen = (self.radius + self.margin - sd).clamp(min=0).square()
+        pen = pen * valid[:, None, None, :, None]
+        return pen.sum(dim=(2, 3, 4)) * DT
+
+
+def point_segment_distance(points: Tensor, a: Tensor, b: Tensor) -> Tensor:
+    """Distance of points (..., 2) to segments a-b (..., 2); broadcasts."""
+    ab = b - a
+    t = ((points - a) * ab).sum(-1) / ab.square().sum(-1).clamp(min=1e-9)
+    foot = a + t.clamp(0, 1)[..., None] * ab
+    return ((points - foot).square().sum(-1) + 1e-12).sqrt()
+
+
+class OffroadCost:
+    """Distance beyond half a lane width from every drivable lane centreline.
+
+    Drivable: valid map polylines of the lane kind whose lane type is not a bike lane;
+    segments join consecutive points of a polyline. Cost per plan: sum over steps of
+    relu(distance to the nearest segment - half lane width)^2 * dt. A scene without a
+    drivable lane costs 0.
+    """
+
+    def __init__(self, scene: Mapping[str, Tensor], half_lane_width_m: float = 1.75,
+                 max_segments: int = 64) -> None:
+        m = scene["map"]                                                  # (B, P, Q, 17)
+        drivable = scene["map_valid"] & (m[..., 0, MAP_IS_LANE] > 0.5) \
+            & (m[..., 0, MAP_TYPE].round() != LANE_BIKE)                  # (B, P)
+        xy = m[..., MAP_X:MAP_Y + 1]
+        self.a = xy[:, :, :-1].flatten(1, 2)                              # (B, S, 2)
+        self.b = xy[:, :, 1:].flatten(1, 2)
+        q = m.shape[2] - 1
+        self.valid = drivable[:, :, None].expand(-1, -1, q).flatten(1, 2)  # (B, S)
+        self.has_lane = self.valid.any(dim=1)                             # (B,)
+        self.half_width = half_lane_width_m
+        self.max_segments = max_segments
+
+    def _nearest(self, plans: Tensor) -> Tensor:
+        """Indices (B, M) of the segments nearest the scene's plans (every 5th waypoint)."""
+        with torch.no_grad():
+            coarse = plans[:, :, 4::5].flatten(1, 2)                      # (B, K*16, 2)
+            d = point_segment_distance(coarse[:, :, None], self.a[:, None], self.b[:, None])
+            d = d.amin(dim=1).masked_fill(~self.valid, _BIG)              # (B, S)
+        return d.topk(min(self.max_segments, d.shape[1]), dim=1, largest=False).indices
+
+    def distance(self, plans: Tensor) -> Tensor:
+        """Distance (B, K, T) of each waypoint to the nearest drivable centreline segment."""
+        if self.a.shape[1] == 0:
+            return plans.new_full(plans.shape[:3], _BIG)
+        idx = self._nearest(plans)
+        rows = torch.arange(plans.shape[0], device=plans.device)[:, None]
+        a, b, valid = self.a[rows, idx], self.b[rows, idx], self.valid[rows, idx]
+        d = point_segment_distance(plans[..., None, :], a[:, None, None], b[:, None, None])
+        return d.masked_fill(~valid[:, None, None], _BIG).amin(dim=-1)
+
+    def __call__(self, plans: Tensor) -> Tensor:
+        excess = (self.distance(plans) - self.half_width).clamp(min=0)
+        excess = excess * self.has_lane[:, None, None]
+        return excess.square().sum(dim=-1) * DT
+
+
+def goal_steps(num_goal_points: int) -> tuple[int, ...]:
+    """Future-step indices of the goal points: 5 route points at +1..+5 s, or the +8 s
+    endpoint (the store's default goal offsets)."""
+    if num_goal_points == 5:
+        return (9, 19, 29, 39, 49)
+    if num_goal_points == 1:
+        return (79,)
+    raise ValueError(f"no goal times for {num_goal_points} goal points")
+
+
+class RouteCost:
+    """Adherence to the planner's goal input: sum over valid goal points of
+    relu(|x(t_g) - g| - tolerance)^2."""
+
+    def __init__(self, scene: Mapping[str, Tensor], tolerance_m: float = 0.5) -> None:
+        self.goal = scene["goal"]                                         # (B, G, 2)
+        self.valid = scene["goal_valid"]                                  # (B, G)
+        self.steps = list(goal_steps(self.goal.shape[1]))
+        self.tolerance = tolerance_m
+
+    def __call__(self, plans: Tensor) -> Tensor:
+        d = (plans[:, :, self.steps] - self.goal[:, None]).norm(dim=-1)  # (B, K, G)
+        excess = (d - self.tolerance).clamp(min=0).square()
+        return (excess * self.valid[:, None]).sum(dim=-1)
+
+
+def kinematics(plans: Tensor, history: Tensor, history_valid: Tensor
+               ) -> tuple[Tensor, Tensor, Tensor]:
+    """(longitudinal acceleration (B, K, T), lateral acceleration (B, K, T), jerk magnitude
+    (B, K, T - 1)) by finite differences at 10 Hz. The path starts with the ego's position
+    one step before the current one (history (B, 11, 6); where that step is invalid, the
+    current velocity extrapolated back) and the current position (the origin), so the first
+    acceleration is from the current state to the plan. Directions of travel as
+    :func:`travel_direction`."""
+    v0 = history[:, -1, 4:6]                                              # (B, 2)
+    prev = torch.where(history_valid[:, -2:-1], history[:, -2, 0:2], -v0 * DT)
+    start = torch.stack([prev, torch.zeros_like(v0)], dim=1)              # (B, 2, 2)
+    path = torch.cat([start[:, None].expand(-1, plans.shape[1], -1, -1), plans], dim=2)
+    vel = path.diff(dim=2) / DT                                           # (B, K, T+1, 2)
+    acc = vel.diff(dim=2) / DT                                            # (B, K, T, 2)
+    jerk = acc.diff(dim=2) / DT                                           # (B, K, T-1, 2)
+    u = travel_direction(plans)
+    lon = (acc * u).sum(-1)
+    lat = acc[..., 1] * u[..., 0] - acc[..., 0] * u[..., 1]
+    return lon, lat, (jerk.square().sum(-1) + 1e-12).sqrt()
+
+
+class ComfortCost:
+    """Excess over the comfort limits: sum over steps of relu(a_lon - max)^2 +
+    relu(min - a_lon)^2 + relu(|a_lat| - max)^2 + relu(|jerk| - max)^2, times dt."""
+
+    def __init__(self, scene: Mapping[str, Tensor], limits: ComfortLimits = ComfortLimits()
+                 ) -> None:
+        self.history = scene["ego_history"]
+        self.history_valid = scene["ego_history_valid"]
+        self.limits = limits
+
+    def __call__(self, plans: Tensor) -> Tensor:
+        lim = self.limits
+        lon, lat, jerk = kinematics(plans, self.history, self.history_valid)
+        excess = ((lon - lim.max_lon_accel).clamp(min=0).square()
+                  + (lim.min_lon_accel - lon).clamp(min=0).square()
+                  + (lat.abs() - lim.max_abs_lat_accel).clamp(min=0).square()).sum(-1)
+        excess = excess + (jerk - lim.max_abs_jerk).clamp(min=0).square().sum(-1)
+        return excess * DT

@@ -1,0 +1,246 @@
+"""Cost guidance (models/guidance.py, Planner.sample(guidance=...)): each cost's value and
+gradient on hand-made scenes (a plan through a parked car, a plan off the lane, a plan off its
+route, a plan accelerating too hard), that guidance lowers a known cost on a toy model, that
+weight 0 gives exactly the unguided samples, that guided sampling is seeded, and that the
+costs never read the ground-truth future.
+
+CPU only, tiny models, float64 where values are compared."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from latent.fit import fit_codec_arrays
+from latent.synthetic import smooth_trajectories
+from latent.torch_codec import TorchTrajectoryCodec
+from models.evaluation import diffusion_predict
+from models.guidance import (DT, CollisionCost, ComfortCost, GuidanceConfig, GuidanceSchedule,
+                             OffroadCost, RouteCost, kinematics, total_cost)
+from models.inputs import input_statistics, scene_batch
+from models.networks import LatentDiffusion
+from models.planner import Planner
+
+from _models import SHAPES, TINY, store_arrays
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+F64 = torch.float64
+T = torch.arange(1, 81, dtype=F64) * DT
+
+
+def _scene(agents=(), lanes=(), goal=None, v0=(10.0, 0.0)) -> dict[str, torch.Tensor]:
+    """One scene: agents as (x, y, vx, vy, yaw, length, width); lanes as ((x0, y0), (x1, y1),
+    lane type) straight polylines of 10 points; goal (G, 2); the ego moving at v0 (ego frame)."""
+    a = torch.zeros(1, max(1, len(agents)), 11, dtype=F64)
+    for i, (x, y, vx, vy, yaw, length, width) in enumerate(agents):
+        a[0, i, :8] = torch.tensor([x, y, vx, vy, np.cos(yaw), np.sin(yaw), length, width])
+    m = torch.zeros(1, max(1, len(lanes)), 10, 17, dtype=F64)
+    for i, (p0, p1, lane_type) in enumerate(lanes):
+        s = torch.linspace(0, 1, 10, dtype=F64)[:, None]
+        m[0, i, :, :2] = torch.tensor(p0, dtype=F64) + s * (torch.tensor(p1, dtype=F64)
+                                                             - torch.tensor(p0, dtype=F64))
+        m[0, i, :, 4] = 1.0
+        m[0, i, :, 11] = lane_type
+    hist = torch.zeros(1, 11, 6, dtype=F64)
+    steps = torch.arange(-10, 1, dtype=F64) * DT
+    hist[0, :, 0] = steps * v0[0]
+    hist[0, :, 1] = steps * v0[1]
+    hist[0, :, 4:6] = torch.tensor(v0, dtype=F64)
+    g = torch.zeros(1, 5, 2, dtype=F64) if goal is None else torch.as_tensor(goal, dtype=F64)[None]
+    return {"agents": a, "agents_valid": torch.tensor([[True] * len(agents) or [False]]),
+            "map": m, "map_valid": torch.tensor([[True] * len(lanes) or [False]]),
+            "goal": g, "goal_valid": torch.ones(g.shape[:2], dtype=torch.bool),
+            "ego_history": hist, "ego_history_valid": torch.ones(1, 11, dtype=torch.bool)}
+
+
+def _static(x: float, y: float = 0.0) -> torch.Tensor:
+    return torch.tensor([x, y], dtype=F64).expand(1, 1, 80, 2).clone()
+
+
+def _straight(speed: float, y: float = 0.0) -> torch.Tensor:
+    return torch.stack([speed * T, torch.full_like(T, y)], -1)[None, None].clone()
+
+
+def _grad(cost, plan: torch.Tensor) -> torch.Tensor:
+    plan = plan.clone().requires_grad_(True)
+    cost(plan).sum().backward()
+    return plan.grad
+
+
+PARKED = (20.0, 0.0, 0.0, 0.0, 0.0, 4.5, 1.8)      # a parked car 20 m ahead, on the ego's path
+
+
+def test_collision_value_and_gradient_in_front_of_a_parked_car():
+    """Stopped 1 m short of a parked car's rear (front disc centre to box face): each of
+    the 80 steps penetrates r + margin - 1 m."""
+    cost = CollisionCost(_scene([PARKED]), 4.8, 2.0, margin_m=0.3)
+    r = (0.8 ** 2 + 1.0 ** 2) ** 0.5
+    x = 20 - 2.25 - 1.6 - 1.0
+    pen = r + 0.3 - 1.0
+    assert float(cost(_static(x))) == pytest.approx(80 * pen ** 2 * DT, rel=1e-9)
+    g = _grad(cost, _static(x))
+    torch.testing.assert_close(g[..., 0], torch.full((1, 1, 80), 2 * pen * DT, dtype=F64))
+    torch.testing.assert_close(g[..., 1], torch.zeros(1, 1, 80, dtype=F64))
+    assert float(cost(_static(x - 1.0))) == 0.0                 # 2 m short: clear
+
+
+def test_collision_through_a_parked_car_and_around_it():
+    cost = CollisionCost(_scene([PARKED]))
+    through = _straight(5.0)                                   # reaches 20 m at 4 s
+    around = _straight(5.0, y=4.0)                             # 4 m to the side
+    assert float(cost(through)) > 1.0
+    assert float(cost(around)) == 0.0
+    g = _grad(cost, through)
+    hit = (torch.arange(80) >= 25) & (torch.arange(80) <= 55)    # ~2.9 .. 5.1 s
+    assert (g[0, 0, ~hit] == 0).all() and g[0, 0, hit].abs().sum() > 0
+    torch.autograd.gradcheck(lambda p: cost(p), (through + 0.013).requires_grad_(True))
+
+
+def test_collision_moves_agents_at_constant_velocity():
+    """An agent 30 m behind a stopped ego at 5 m/s reaches it after ~6 s: cost only then."""
+    ego = _static(30.0)
+    moving = CollisionCost(_scene([(0.0, 0.0, 5.0, 0.0, 0.0, 4.5, 1.8)]))
+    assert float(CollisionCost(_scene([(0.0, 0.0, 0.0, 0.0, 0.0, 4.5, 1.8)]))(ego)) == 0.0
+    g = _grad(moving, ego)
+    touched = g[0, 0].abs().sum(-1) > 0
+    steps = torch.nonzero(touched).flatten()
+    assert float(moving(ego)) > 0 and 40 <= int(steps.min()) and int(steps.max()) <= 79
+
+
+def test_offroad_value_and_gradient_off_the_lane():
+    """A lane along y = 0 and a bike lane along y = 3: a plan at y = 3 is 1.25 m beyond half
+    a lane width (1.75 m); at y = 1 it is on the road."""
+    scene = _scene(lanes=[((-10.0, 0.0), (100.0, 0.0), 2), ((-10.0, 3.0), (100.0, 3.0), 3)])
+    cost = OffroadCost(scene, half_lane_width_m=1.75)
+    off = _straight(8.0, y=3.0)
+    assert float(cost(off)) == pytest.approx(80 * 1.25 ** 2 * DT, rel=1e-9)
+    torch.testing.assert_close(_grad(cost, off)[..., 1],
+                               torch.full((1, 1, 80), 2 * 1.25 * DT, dtype=F64))
+    assert float(cost(_straight(8.0, y=1.0))) == 0.0
+    torch.autograd.gradcheck(lambda p: cost(p), (off + 0.01).requires_grad_(True))
+    # no drivable lane in the scene: no opinion
+    assert float(OffroadCost(_scene(lanes=[((-10.0, 3.0), (100.0, 3.0), 3)]))(off)) == 0.0
+
+
+def test_route_value_and_gradient():
+    goal = torch.stack([8.0 * T[[9, 19, 29, 39, 49]], torch.zeros(5, dtype=F64)], -1)
+    cost = RouteCost(_scene(goal=goal), tolerance_m=0.5)
+    assert float(cost(_straight(8.0))) == 0.0
+    off = _straight(8.0, y=1.5)
+    assert float(cost(off)) == pytest.approx(5 * 1.0 ** 2, rel=1e-9)
+    g = _grad(cost, off)[0, 0, :, 1]
+    assert set(torch.nonzero(g).flatten().tolist()) == {9, 19, 29, 39, 49}
+    torch.testing.assert_close(g[[9, 19, 29, 39, 49]], torch.full((5,), 2.0, dtype=F64))
+
+
+def test_comfort_value_and_kinematics():
+    """Constant acceleration a from the ego's own history: every finite-difference
+    acceleration is a and every jerk 0; a = 3 m/s^2 exceeds 2.4 by 0.6 at each of 80 steps."""
+    v0, a = 5.0, 3.0
+
+    def accelerating(a: float) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        scene = _scene(v0=(v0, 0.0))
+        hist_t = torch.arange(-10, 1, dtype=F64) * DT
+        scene["ego_history"][0, :, 0] = v0 * hist_t + 0.5 * a * hist_t ** 2
+        return scene, torch.stack([v0 * T + 0.5 * a * T ** 2, torch.zeros_like(T)], -1)[None, None]
+
+    scene, plan = accelerating(a)
+    lon, lat, jerk = kinematics(plan, scene["ego_history"], scene["ego_history_valid"])
+    torch.testing.assert_close(lon, torch.full_like(lon, a))
+    torch.testing.assert_close(lat, torch.zeros_like(lat))
+    assert float(jerk.max()) < 1e-5
+    cost = ComfortCost(scene)
+    assert float(cost(plan)) == pytest.approx(80 * 0.6 ** 2 * DT, rel=1e-6)
+    calm_scene, calm = accelerating(2.0)
+    assert float(ComfortCost(calm_scene)(calm)) == 0.0
+    # the same plan after a history at constant speed: the accelerations are 1 (the first
+    # step's velocity is its midpoint's), then 2 m/s^2: one jerk of 10 m/s^3 (limit 8.37)
+    assert float(ComfortCost(_scene(v0=(v0, 0.0)))(calm)) == pytest.approx(
+        (10.0 - 8.37) ** 2 * DT, rel=1e-6)
+    # a circle at 10 m/s of radius 15 m: lateral acceleration v^2 / R = 6.7 m/s^2
+    ang = 10.0 * T / 15.0
+    circle = torch.stack([15 * torch.sin(ang), 15 * (1 - torch.cos(ang))], -1)[None, None]
+    scene = _scene(v0=(10.0, 0.0))
+    _, lat, _ = kinematics(circle, scene["ego_history"], scene["ego_history_valid"])
+    assert float(lat[0, 0, 5:].mean()) == pytest.approx(100 / 15, rel=0.02)
+    torch.autograd.gradcheck(lambda p: ComfortCost(scene)(p), circle.clone().requires_grad_(True))
+
+
+# -- guided sampling on a toy model ----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def toy():
+    """A tiny v-prediction model (random weights), a float64 codec of smooth trajectories,
+    and one scene with a lane along y = -6 only: most unguided plans are off it."""
+    codec = TorchTrajectoryCodec.from_codec(
+        fit_codec_arrays(smooth_trajectories(2000, seed=1, noise_m=0.02)), dtype=F64)
+    arrays = store_arrays(4, seed=3)
+    torch.manual_seed(0)
+    model = LatentDiffusion(replace(TINY, prediction="v", latent_scale=2.0), SHAPES,
+                            input_statistics(arrays, "route")).eval()
+    planner = Planner(model, codec)
+    batch = scene_batch(arrays, slice(None), "route")
+    lanes = [((-20.0, -6.0), (150.0, -6.0), 2)]
+    scene = {k: v.expand(4, *v.shape[1:]).clone() for k, v in _scene(lanes=lanes).items()}
+    return planner, batch, scene
+
+
+def test_guidance_lowers_the_offroad_cost(toy):
+    planner, batch, scene = toy
+    cost = OffroadCost(scene)
+    plain = planner.sample(batch, k=8, num_steps=20, seed=1)
+    sched = GuidanceSchedule(step_size=0.1, inner_steps=4, active_fraction=0.5, max_step_m=5.0)
+    guided = planner.sample(batch, k=8, num_steps=20, seed=1, guidance=[(cost, 1.0)],
+                            guidance_schedule=sched)
+    before, after = float(cost(plain).mean()), float(cost(guided).mean())
+    assert before > 1.0 and after < 0.5 * before
+
+
+def test_weight_zero_is_exactly_unguided_and_guided_is_seeded(toy):
+    planner, batch, scene = toy
+    terms = GuidanceConfig(collision=1.0, offroad=1.0, route=1.0, comfort=1.0).terms(scene)
+    plain = planner.sample(batch, k=4, num_steps=10, seed=5)
+    zero = planner.sample(batch, k=4, num_steps=10, seed=5, guidance=[(c, 0.0) for c, _ in terms])
+    assert torch.equal(plain, zero)
+    assert GuidanceConfig().scaled(0.0).terms(scene) == []
+    a = planner.sample(batch, k=4, num_steps=10, seed=5, guidance=terms)
+    b = planner.sample(batch, k=4, num_steps=10, seed=5, guidance=terms)
+    assert torch.equal(a, b) and not torch.equal(a, plain)
+
+
+def test_schedule_guides_the_last_fraction_of_the_steps():
+    s = GuidanceSchedule(active_fraction=0.3)
+    assert [s.active(i, 10) for i in range(10)] == [False] * 7 + [True] * 3
+    assert not any(GuidanceSchedule(active_fraction=0.0).active(i, 10) for i in range(10))
+    with pytest.raises(ValueError):
+        GuidanceSchedule(active_fraction=1.5)
+
+
+def test_the_trust_region_caps_each_step_in_metres(toy):
+    planner, _, scene = toy
+    codec = planner.codec
+    z0 = torch.zeros(4, 16)
+    terms = [(OffroadCost(scene), 1e6)]
+    out = planner._guide(z0, terms, GuidanceSchedule(step_size=1.0, max_step_m=0.5), 4, 1)
+    move = codec.decode_delta((out - z0) / planner.model.config.latent_scale)
+    assert float(move.norm(dim=-1).amax()) == pytest.approx(0.5, rel=1e-4)
+    assert float(total_cost(terms, codec.decode(out[:, None].double() / 2.0)).sum()) < \
+        float(total_cost(terms, codec.decode(z0[:, None].double())).sum())
+
+
+def test_guided_predictions_ignore_the_ground_truth_future(toy):
+    """diffusion_predict builds the costs from the scene arrays only: changing the stored
+    future changes no guided plan."""
+    planner, _, _ = toy
+    arrays = store_arrays(4, seed=3)
+    arrays["future"] = np.zeros((4, 80, 2), np.float32)
+    arrays["future_valid"] = np.ones((4, 80), bool)
+    predict = diffusion_predict(planner, 3, 8, seed=0, guidance=GuidanceConfig(route=1.0))
+    batch = scene_batch(arrays, slice(None), "route")
+    first = predict(batch, arrays, 0)
+    arrays["future"] = arrays["future"] + 50.0
+    assert np.array_equal(first, predict(batch, arrays, 0))
