@@ -24,9 +24,9 @@ futures) are not part of the scene batch the costs are built from.
     terms = config.terms(scene)              # [(cost, weight), ...] for Planner.sample
     plans = planner.sample(batch, k=20, guidance=terms, guidance_schedule=config.schedule)
 
-To keep the compute bounded, collision looks at the `max_agents` agents nearest each scene's
-plans and off-road at the `max_segments` lane segments nearest them (selected without
-gradient at every evaluation).
+To keep the compute bounded, collision checks every 2nd step against the `max_agents` agents
+nearest each scene's plans and off-road every 4th waypoint against the `max_segments` lane
+segments nearest them (both selected without gradient at every evaluation).
 """
 
 from __future__ import annotations
@@ -103,9 +103,9 @@ class GuidanceConfig:
     ego_length_m: float = 4.8
     ego_width_m: float = 2.0
     collision_margin_m: float = 0.3
-    max_agents: int = 8
+    max_agents: int = 4
     half_lane_width_m: float = 1.75
-    max_segments: int = 64
+    max_segments: int = 32
     route_tolerance_m: float = 0.5
     comfort_limits: ComfortLimits = ComfortLimits()
     schedule: GuidanceSchedule = field(default_factory=GuidanceSchedule)
@@ -164,15 +164,17 @@ class CollisionCost:
 
     The ego is `discs` discs of radius sqrt((L / 2n)^2 + (W / 2)^2) centred along its
     direction of travel (they cover the L x W box); an agent is its oriented box at
-    p + v t with its current yaw. Cost per plan: sum over steps, agents and discs of
-    relu(r + margin - signed distance)^2 * dt.
+    p + v t with its current yaw. Cost per plan: sum over every `stride`-th step (0.2 s by
+    default), the `max_agents` agents nearest the scene's plans and the discs of
+    relu(r + margin - signed distance)^2 * (stride dt).
     """
 
     def __init__(self, scene: Mapping[str, Tensor], ego_length_m: float = 4.8,
-                 ego_width_m: float = 2.0, margin_m: float = 0.3, max_agents: int = 8,
-                 discs: int = 3) -> None:
+                 ego_width_m: float = 2.0, margin_m: float = 0.3, max_agents: int = 4,
+                 discs: int = 3, stride: int = 2) -> None:
         agents = scene["agents"]                                          # (B, A, 11)
-        steps = _times(80, agents)                                        # (T,)
+        self.stride = stride
+        steps = _times(80, agents)[stride - 1::stride]                    # (T / stride,)
         pos = agents[..., None, AGENT_X:AGENT_X + 2] \
             + agents[..., None, AGENT_VX:AGENT_VX + 2] * steps[:, None]   # (B, A, T, 2)
         self.pos = pos.transpose(1, 2)                                    # (B, T, A, 2)
@@ -186,9 +188,10 @@ class CollisionCost:
                         - (discs - 1) / 2) * (ego_length_m / discs)       # (D,)
 
     def _nearest(self, plans: Tensor) -> Tensor:
-        """Indices (B, M) of the agents that come nearest any of the scene's plans."""
+        """Indices (B, M) of the agents that come nearest any of the scene's plans (at every
+        other checked step)."""
         with torch.no_grad():
-            d = (plans[:, :, :, None] - self.pos[:, None]).norm(dim=-1)  # (B, K, T, A)
+            d = (plans[:, :, ::2, None] - self.pos[:, None, ::2]).norm(dim=-1)  # (B, K, T', A)
             d = d.amin(dim=(1, 2)).masked_fill(~self.valid, _BIG)
         m = min(self.max_agents, d.shape[1])
         return d.topk(m, dim=1, largest=False).indices
@@ -197,19 +200,20 @@ class CollisionCost:
         b = plans.shape[0]
         if self.valid.shape[1] == 0:
             return plans.new_zeros(plans.shape[:2])
+        direction = travel_direction(plans)[:, :, self.stride - 1::self.stride]
+        plans = plans[:, :, self.stride - 1::self.stride]                 # (B, K, T', 2)
         idx = self._nearest(plans)                                        # (B, M)
         rows = torch.arange(b, device=plans.device)[:, None]
         pos = self.pos.gather(2, idx[:, None, :, None].expand(-1, self.pos.shape[1], -1, 2))
         cos_sin, half = self.cos_sin[rows, idx], self.half[rows, idx]     # (B, M, 2)
         valid = self.valid[rows, idx]                                     # (B, M)
-        direction = travel_direction(plans)                               # (B, K, T, 2)
         discs = plans[..., None, :] + self.offsets[:, None] * direction[..., None, :]
         sd = box_signed_distance(discs[:, :, :, None],                    # (B, K, T, M, D)
                                  pos[:, None, :, :, None], cos_sin[:, None, None, :, None],
                                  half[:, None, None, :, None])
         pen = (self.radius + self.margin - sd).clamp(min=0).square()
         pen = pen * valid[:, None, None, :, None]
-        return pen.sum(dim=(2, 3, 4)) * DT
+        return pen.sum(dim=(2, 3, 4)) * (DT * self.stride)
 
 
 def point_segment_distance(points: Tensor, a: Tensor, b: Tensor) -> Tensor:
@@ -224,13 +228,16 @@ class OffroadCost:
     """Distance beyond half a lane width from every drivable lane centreline.
 
     Drivable: valid map polylines of the lane kind whose lane type is not a bike lane;
-    segments join consecutive points of a polyline. Cost per plan: sum over steps of
-    relu(distance to the nearest segment - half lane width)^2 * dt. A scene without a
-    drivable lane costs 0.
+    segments join consecutive points of a polyline. Cost per plan: sum over every `stride`-th
+    waypoint (0.4 s by default) of relu(distance to the nearest segment - half lane width)^2
+    * (stride dt), over the waypoints the stored map covers: inside the bounding box of the
+    scene's lane points (grown by the half width), and, where the store kept its maximum of
+    polylines (the nearest ones), nearer the ego than the farthest kept one minus the half
+    width. A scene without a drivable lane costs 0.
     """
 
     def __init__(self, scene: Mapping[str, Tensor], half_lane_width_m: float = 1.75,
-                 max_segments: int = 64) -> None:
+                 max_segments: int = 32, stride: int = 4) -> None:
         m = scene["map"]                                                  # (B, P, Q, 17)
         drivable = scene["map_valid"] & (m[..., 0, MAP_IS_LANE] > 0.5) \
             & (m[..., 0, MAP_TYPE].round() != LANE_BIKE)                  # (B, P)
@@ -242,17 +249,34 @@ class OffroadCost:
         self.has_lane = self.valid.any(dim=1)                             # (B,)
         self.half_width = half_lane_width_m
         self.max_segments = max_segments
+        self.stride = stride
+        pts = xy.flatten(1, 2)                                            # (B, P*Q, 2)
+        ok = scene["map_valid"][:, :, None].expand(-1, -1, m.shape[2]).flatten(1, 2)[..., None]
+        self.lo = torch.where(ok, pts, _BIG).amin(dim=1) - half_lane_width_m   # (B, 2)
+        self.hi = torch.where(ok, pts, -_BIG).amax(dim=1) + half_lane_width_m
+        full = scene["map_valid"].all(dim=1)
+        near = torch.where(ok[..., 0], pts.norm(dim=-1), 0.0).reshape(m.shape[:3]).amin(-1)
+        far = torch.where(scene["map_valid"], near, 0.0).amax(dim=1)      # (B,)
+        self.radius = torch.where(full, far - half_lane_width_m, torch.full_like(far, _BIG))
+
+    def covered(self, points: Tensor) -> Tensor:
+        """Whether the stored map covers points (B, ..., 2): (B, ...)."""
+        shape = (points.shape[0],) + (1,) * (points.ndim - 2)
+        lo, hi = self.lo.reshape(*shape, 2), self.hi.reshape(*shape, 2)
+        inside = ((points >= lo) & (points <= hi)).all(dim=-1)
+        return inside & (points.norm(dim=-1) < self.radius.reshape(shape))
 
     def _nearest(self, plans: Tensor) -> Tensor:
-        """Indices (B, M) of the segments nearest the scene's plans (every 5th waypoint)."""
+        """Indices (B, M) of the segments nearest the scene's plans (every 2 s)."""
         with torch.no_grad():
-            coarse = plans[:, :, 4::5].flatten(1, 2)                      # (B, K*16, 2)
+            coarse = plans[:, :, 19::20].flatten(1, 2)                    # (B, K*4, 2)
             d = point_segment_distance(coarse[:, :, None], self.a[:, None], self.b[:, None])
             d = d.amin(dim=1).masked_fill(~self.valid, _BIG)              # (B, S)
         return d.topk(min(self.max_segments, d.shape[1]), dim=1, largest=False).indices
 
     def distance(self, plans: Tensor) -> Tensor:
-        """Distance (B, K, T) of each waypoint to the nearest drivable centreline segment."""
+        """Distance (B, K, T) of each waypoint of plans (B, K, T, 2) to the nearest drivable
+        centreline segment among the `max_segments` nearest the scene's plans."""
         if self.a.shape[1] == 0:
             return plans.new_full(plans.shape[:3], _BIG)
         idx = self._nearest(plans)
@@ -262,9 +286,10 @@ class OffroadCost:
         return d.masked_fill(~valid[:, None, None], _BIG).amin(dim=-1)
 
     def __call__(self, plans: Tensor) -> Tensor:
+        plans = plans[:, :, self.stride - 1::self.stride]                 # (B, K, T', 2)
         excess = (self.distance(plans) - self.half_width).clamp(min=0)
-        excess = excess * self.has_lane[:, None, None]
-        return excess.square().sum(dim=-1) * DT
+        excess = excess * (self.covered(plans) & self.has_lane[:, None, None])
+        return excess.square().sum(dim=-1) * (DT * self.stride)
 
 
 def goal_steps(num_goal_points: int) -> tuple[int, ...]:

@@ -33,11 +33,12 @@ T = torch.arange(1, 81, dtype=F64) * DT
 
 def _scene(agents=(), lanes=(), goal=None, v0=(10.0, 0.0)) -> dict[str, torch.Tensor]:
     """One scene: agents as (x, y, vx, vy, yaw, length, width); lanes as ((x0, y0), (x1, y1),
-    lane type) straight polylines of 10 points; goal (G, 2); the ego moving at v0 (ego frame)."""
+    lane type) straight polylines of 10 points (and one empty slot: the store kept every lane);
+    goal (G, 2); the ego moving at v0 (ego frame)."""
     a = torch.zeros(1, max(1, len(agents)), 11, dtype=F64)
     for i, (x, y, vx, vy, yaw, length, width) in enumerate(agents):
         a[0, i, :8] = torch.tensor([x, y, vx, vy, np.cos(yaw), np.sin(yaw), length, width])
-    m = torch.zeros(1, max(1, len(lanes)), 10, 17, dtype=F64)
+    m = torch.zeros(1, len(lanes) + 1, 10, 17, dtype=F64)
     for i, (p0, p1, lane_type) in enumerate(lanes):
         s = torch.linspace(0, 1, 10, dtype=F64)[:, None]
         m[0, i, :, :2] = torch.tensor(p0, dtype=F64) + s * (torch.tensor(p1, dtype=F64)
@@ -51,7 +52,7 @@ def _scene(agents=(), lanes=(), goal=None, v0=(10.0, 0.0)) -> dict[str, torch.Te
     hist[0, :, 4:6] = torch.tensor(v0, dtype=F64)
     g = torch.zeros(1, 5, 2, dtype=F64) if goal is None else torch.as_tensor(goal, dtype=F64)[None]
     return {"agents": a, "agents_valid": torch.tensor([[True] * len(agents) or [False]]),
-            "map": m, "map_valid": torch.tensor([[True] * len(lanes) or [False]]),
+            "map": m, "map_valid": torch.tensor([[True] * len(lanes) + [False]]),
             "goal": g, "goal_valid": torch.ones(g.shape[:2], dtype=torch.bool),
             "ego_history": hist, "ego_history_valid": torch.ones(1, 11, dtype=torch.bool)}
 
@@ -76,7 +77,7 @@ PARKED = (20.0, 0.0, 0.0, 0.0, 0.0, 4.5, 1.8)      # a parked car 20 m ahead, on
 def test_collision_value_and_gradient_in_front_of_a_parked_car():
     """Stopped 1 m short of a parked car's rear (front disc centre to box face): each of
     the 80 steps penetrates r + margin - 1 m."""
-    cost = CollisionCost(_scene([PARKED]), 4.8, 2.0, margin_m=0.3)
+    cost = CollisionCost(_scene([PARKED]), 4.8, 2.0, margin_m=0.3, stride=1)
     r = (0.8 ** 2 + 1.0 ** 2) ** 0.5
     x = 20 - 2.25 - 1.6 - 1.0
     pen = r + 0.3 - 1.0
@@ -85,10 +86,16 @@ def test_collision_value_and_gradient_in_front_of_a_parked_car():
     torch.testing.assert_close(g[..., 0], torch.full((1, 1, 80), 2 * pen * DT, dtype=F64))
     torch.testing.assert_close(g[..., 1], torch.zeros(1, 1, 80, dtype=F64))
     assert float(cost(_static(x - 1.0))) == 0.0                 # 2 m short: clear
+    # every 2nd step (the default), each weighs 0.2 s: the same total, the gradient on them
+    every2 = CollisionCost(_scene([PARKED]), 4.8, 2.0, margin_m=0.3)
+    assert float(every2(_static(x))) == pytest.approx(80 * pen ** 2 * DT, rel=1e-9)
+    g2 = _grad(every2, _static(x))[0, 0, :, 0]
+    torch.testing.assert_close(g2[1::2], torch.full((40,), 2 * pen * 2 * DT, dtype=F64))
+    assert float(g2[0::2].abs().max()) < 1e-12
 
 
 def test_collision_through_a_parked_car_and_around_it():
-    cost = CollisionCost(_scene([PARKED]))
+    cost = CollisionCost(_scene([PARKED]), stride=1)
     through = _straight(5.0)                                   # reaches 20 m at 4 s
     around = _straight(5.0, y=4.0)                             # 4 m to the side
     assert float(cost(through)) > 1.0
@@ -102,7 +109,7 @@ def test_collision_through_a_parked_car_and_around_it():
 def test_collision_moves_agents_at_constant_velocity():
     """An agent 30 m behind a stopped ego at 5 m/s reaches it after ~6 s: cost only then."""
     ego = _static(30.0)
-    moving = CollisionCost(_scene([(0.0, 0.0, 5.0, 0.0, 0.0, 4.5, 1.8)]))
+    moving = CollisionCost(_scene([(0.0, 0.0, 5.0, 0.0, 0.0, 4.5, 1.8)]), stride=1)
     assert float(CollisionCost(_scene([(0.0, 0.0, 0.0, 0.0, 0.0, 4.5, 1.8)]))(ego)) == 0.0
     g = _grad(moving, ego)
     touched = g[0, 0].abs().sum(-1) > 0
@@ -114,12 +121,16 @@ def test_offroad_value_and_gradient_off_the_lane():
     """A lane along y = 0 and a bike lane along y = 3: a plan at y = 3 is 1.25 m beyond half
     a lane width (1.75 m); at y = 1 it is on the road."""
     scene = _scene(lanes=[((-10.0, 0.0), (100.0, 0.0), 2), ((-10.0, 3.0), (100.0, 3.0), 3)])
-    cost = OffroadCost(scene, half_lane_width_m=1.75)
+    cost = OffroadCost(scene, half_lane_width_m=1.75, stride=1)
     off = _straight(8.0, y=3.0)
     assert float(cost(off)) == pytest.approx(80 * 1.25 ** 2 * DT, rel=1e-9)
     torch.testing.assert_close(_grad(cost, off)[..., 1],
                                torch.full((1, 1, 80), 2 * 1.25 * DT, dtype=F64))
     assert float(cost(_straight(8.0, y=1.0))) == 0.0
+    # every 4th waypoint (the default), each weighs 0.4 s
+    assert float(OffroadCost(scene)(off)) == pytest.approx(80 * 1.25 ** 2 * DT, rel=1e-9)
+    # beyond the mapped area (past the lanes' end at x = 100 m) nothing is judged
+    assert float(cost(off + torch.tensor([120.0, 0.0], dtype=F64))) == 0.0
     torch.autograd.gradcheck(lambda p: cost(p), (off + 0.01).requires_grad_(True))
     # no drivable lane in the scene: no opinion
     assert float(OffroadCost(_scene(lanes=[((-10.0, 3.0), (100.0, 3.0), 3)]))(off)) == 0.0
@@ -175,7 +186,8 @@ def test_comfort_value_and_kinematics():
 @pytest.fixture(scope="module")
 def toy():
     """A tiny v-prediction model (random weights), a float64 codec of smooth trajectories,
-    and one scene with a lane along y = -6 only: most unguided plans are off it."""
+    and one scene with one drivable lane along y = -6 (bike lanes at y = +-80 make the map
+    cover the plans): most unguided plans are off it."""
     codec = TorchTrajectoryCodec.from_codec(
         fit_codec_arrays(smooth_trajectories(2000, seed=1, noise_m=0.02)), dtype=F64)
     arrays = store_arrays(4, seed=3)
@@ -184,7 +196,8 @@ def toy():
                             input_statistics(arrays, "route")).eval()
     planner = Planner(model, codec)
     batch = scene_batch(arrays, slice(None), "route")
-    lanes = [((-20.0, -6.0), (150.0, -6.0), 2)]
+    lanes = [((-20.0, -6.0), (150.0, -6.0), 2), ((-20.0, -80.0), (150.0, -80.0), 3),
+             ((-20.0, 80.0), (150.0, 80.0), 3)]
     scene = {k: v.expand(4, *v.shape[1:]).clone() for k, v in _scene(lanes=lanes).items()}
     return planner, batch, scene
 
