@@ -20,6 +20,7 @@ import argparse
 import statistics
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -53,7 +54,7 @@ def bench_size(name: str, arrays: dict[str, np.ndarray], codec: TorchTrajectoryC
     rows = slice(0, args.scenes)
     batch = scene_batch(arrays, rows, cfg.goal, cfg.num_map_polylines)
     scene = scene_batch(arrays, rows, cfg.goal, 0)     # the costs see every stored polyline
-    guidance = GuidanceConfig()
+    guidance = args.guidance
     terms = guidance.terms(scene)
 
     def plain() -> None:
@@ -95,13 +96,20 @@ def main() -> None:
     ap.add_argument("--k", type=int, default=20)
     ap.add_argument("--num-steps", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--active-fraction", type=float, default=None,
+                    help="override the schedule's share of guided steps")
+    ap.add_argument("--inner-steps", type=int, default=None)
     args = ap.parse_args()
+    g = GuidanceConfig()
+    overrides = {k: v for k, v in (("active_fraction", args.active_fraction),
+                                   ("inner_steps", args.inner_steps)) if v is not None}
+    args.guidance = replace(g, schedule=replace(g.schedule, **overrides))
     torch.set_num_threads(args.threads)
     arrays = synthetic_arrays(max(args.scenes, 256), seed=0)
     codec = TorchTrajectoryCodec.from_codec(
         fit_codec_arrays(arrays["future"].astype(np.float64), arrays["future_valid"]))
-    g = GuidanceConfig()
+    g = args.guidance
     print(f"## Guided sampling, {args.scenes} scenes x K = {args.k}, DDIM N = {args.num_steps}, "
           f"{args.threads} threads, {args.repeats} runs each ({load_average()})\n")
     print(f"guidance: {g}\n")

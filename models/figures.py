@@ -1,4 +1,5 @@
-"""Evaluation figures (PNG): the goal fan-out, the sampler sweep, the error by maneuver."""
+"""Evaluation figures (PNG): the goal fan-out, the sampler sweep, the error by maneuver, the
+guidance trade-off."""
 
 from __future__ import annotations
 
@@ -17,12 +18,14 @@ def _plt():
 
 def plot_fanout(scenes: Sequence[Mapping[str, np.ndarray]], panels: Sequence[str],
                 samples: Mapping[tuple[int, str], np.ndarray], titles: Sequence[str],
-                out: Path) -> Path:
+                out: Path, agents: bool = False) -> Path:
     """One row per scene, one column per panel (e.g. no goal / endpoint / route).
 
     scenes[i]: one sample's arrays (map (P, K, 17), map_valid, ego_history, future,
-    future_valid, goal_route, goal_endpoint ...); samples[(i, panel)]: (K, 80, 2) metres;
-    a panel named like "route ..." or "endpoint ..." draws that goal's points.
+    future_valid, goal_route, goal_endpoint, agents, agents_valid ...); samples[(i, panel)]:
+    (K, 80, 2) metres; a panel named like "route ..." or "endpoint ..." draws that goal's
+    points; `agents` draws the other agents' boxes at the current step (parked ones hatched)
+    with their velocity.
     """
     plt = _plt()
     fig, axes = plt.subplots(len(scenes), len(panels), figsize=(4.2 * len(panels),
@@ -35,6 +38,8 @@ def plot_fanout(scenes: Sequence[Mapping[str, np.ndarray]], panels: Sequence[str
             for poly, ok in zip(scene["map"], scene["map_valid"]):
                 if ok:
                     ax.plot(poly[:, 0], poly[:, 1], color="0.8", lw=0.8, zorder=1)
+            if agents:
+                _draw_agents(ax, scene["agents"], scene["agents_valid"])
             for traj in samples[(i, panel)]:
                 ax.plot(traj[:, 0], traj[:, 1], color="tab:blue", alpha=0.35, lw=1, zorder=2)
             hist = scene["ego_history"][scene["ego_history_valid"].astype(bool)][:, :2]
@@ -59,6 +64,55 @@ def plot_fanout(scenes: Sequence[Mapping[str, np.ndarray]], panels: Sequence[str
                 ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
     fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out
+
+
+def _draw_agents(ax, agents: np.ndarray, valid: np.ndarray) -> None:
+    """Agents (A, 11) as oriented boxes at the current step, an arrow for 1 s of velocity."""
+    from matplotlib.patches import Polygon
+    for a, ok in zip(agents, valid):
+        if not ok:
+            continue
+        x, y, vx, vy, c, s, length, width = (float(v) for v in a[:8])
+        corners = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [length / 2, width / 2]
+        xy = corners @ np.array([[c, s], [-s, c]]) + [x, y]
+        ax.add_patch(Polygon(xy, closed=True, fill=False, ec="tab:purple", lw=0.8,
+                             hatch="///" if a[10] > 0.5 else None, zorder=2))
+        if vx * vx + vy * vy > 0.25:
+            ax.arrow(x, y, vx, vy, color="tab:purple", width=0.05, head_width=0.6, zorder=2)
+
+
+def plot_guidance_tradeoff(rows: Sequence[Mapping[str, float | None]], chosen: float,
+                           out: Path) -> Path:
+    """rows: one per guidance weight w ("guidance"), with collision_rate, offroad_rate,
+    unsafe, uncomfortable_rate (shares of the plans), min_ade and time_ratio; two panels:
+    the rates and minADE against w, and the time against the unguided sampler."""
+    plt = _plt()
+    w = [r["guidance"] for r in rows]
+
+    def col(name: str) -> list[float]:
+        return [np.nan if r.get(name) is None else float(r[name]) for r in rows]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for name, label in (("collision_rate", "collision"), ("offroad_rate", "off-road"),
+                        ("unsafe", "collision + off-road"),
+                        ("uncomfortable_rate", "uncomfortable")):
+        a.plot(w, col(name), "o-", label=label)
+    a.set_xlabel("guidance weight w")
+    a.set_ylabel("share of the plans")
+    a.axvline(chosen, color="0.6", ls=":", lw=1)
+    ade = a.twinx()
+    ade.plot(w, col("min_ade"), "ks--", label="minADE")
+    ade.set_ylabel("minADE (m)")
+    lines = a.get_legend_handles_labels()
+    more = ade.get_legend_handles_labels()
+    a.legend(lines[0] + more[0], lines[1] + more[1], fontsize=7, loc="best")
+    b.plot(w, col("time_ratio"), "o-", color="tab:orange")
+    b.axhline(3.0, color="0.6", ls=":", lw=1)
+    b.set_xlabel("guidance weight w")
+    b.set_ylabel("time per scene / unguided")
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
 

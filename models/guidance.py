@@ -24,9 +24,10 @@ futures) are not part of the scene batch the costs are built from.
     terms = config.terms(scene)              # [(cost, weight), ...] for Planner.sample
     plans = planner.sample(batch, k=20, guidance=terms, guidance_schedule=config.schedule)
 
-To keep the compute bounded, collision checks every 2nd step against the `max_agents` agents
-nearest each scene's plans and off-road every 4th waypoint against the `max_segments` lane
-segments nearest them (both selected without gradient at every evaluation).
+To keep the compute bounded, collision checks every 4th step (0.4 s) against the
+`max_agents` agents nearest each scene's plans (only the penetrating steps are
+differentiated) and off-road every 8th waypoint (0.8 s) against the segments beside its
+nearest centreline point.
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ class GuidanceSchedule:
 
     step_size: float = 0.05
     inner_steps: int = 1
-    active_fraction: float = 0.5
+    active_fraction: float = 0.2
     max_step_m: float = 1.0
 
     def __post_init__(self) -> None:
@@ -105,7 +106,6 @@ class GuidanceConfig:
     collision_margin_m: float = 0.3
     max_agents: int = 4
     half_lane_width_m: float = 1.75
-    max_segments: int = 32
     route_tolerance_m: float = 0.5
     comfort_limits: ComfortLimits = ComfortLimits()
     schedule: GuidanceSchedule = field(default_factory=GuidanceSchedule)
@@ -118,7 +118,7 @@ class GuidanceConfig:
         built = {
             "collision": lambda: CollisionCost(scene, self.ego_length_m, self.ego_width_m,
                                                self.collision_margin_m, self.max_agents),
-            "offroad": lambda: OffroadCost(scene, self.half_lane_width_m, self.max_segments),
+            "offroad": lambda: OffroadCost(scene, self.half_lane_width_m),
             "route": lambda: RouteCost(scene, self.route_tolerance_m),
             "comfort": lambda: ComfortCost(scene, self.comfort_limits),
         }
@@ -164,14 +164,14 @@ class CollisionCost:
 
     The ego is `discs` discs of radius sqrt((L / 2n)^2 + (W / 2)^2) centred along its
     direction of travel (they cover the L x W box); an agent is its oriented box at
-    p + v t with its current yaw. Cost per plan: sum over every `stride`-th step (0.2 s by
+    p + v t with its current yaw. Cost per plan: sum over every `stride`-th step (0.4 s by
     default), the `max_agents` agents nearest the scene's plans and the discs of
     relu(r + margin - signed distance)^2 * (stride dt).
     """
 
     def __init__(self, scene: Mapping[str, Tensor], ego_length_m: float = 4.8,
                  ego_width_m: float = 2.0, margin_m: float = 0.3, max_agents: int = 4,
-                 discs: int = 3, stride: int = 2) -> None:
+                 discs: int = 3, stride: int = 4) -> None:
         agents = scene["agents"]                                          # (B, A, 11)
         self.stride = stride
         steps = _times(80, agents)[stride - 1::stride]                    # (T / stride,)
@@ -190,30 +190,42 @@ class CollisionCost:
     def _nearest(self, plans: Tensor) -> Tensor:
         """Indices (B, M) of the agents that come nearest any of the scene's plans (at every
         other checked step)."""
-        with torch.no_grad():
-            d = (plans[:, :, ::2, None] - self.pos[:, None, ::2]).norm(dim=-1)  # (B, K, T', A)
-            d = d.amin(dim=(1, 2)).masked_fill(~self.valid, _BIG)
-        m = min(self.max_agents, d.shape[1])
-        return d.topk(m, dim=1, largest=False).indices
+        d = (plans[:, :, ::2, None] - self.pos[:, None, ::2]).square().sum(-1)  # (B, K, T', A)
+        d = d.amin(dim=(1, 2)).masked_fill(~self.valid, _BIG)
+        return d.topk(min(self.max_agents, d.shape[1]), dim=1, largest=False).indices
+
+    def _penetration(self, plans: Tensor, direction: Tensor, pos: Tensor, cos_sin: Tensor,
+                     half: Tensor) -> Tensor:
+        """relu(r + margin - signed distance) of the discs (..., D) of ego poses (..., 2)
+        against agent boxes (..., 2), all broadcast."""
+        discs = plans[..., None, :] + self.offsets[:, None] * direction[..., None, :]
+        sd = box_signed_distance(discs, pos[..., None, :], cos_sin[..., None, :],
+                                 half[..., None, :])
+        return (self.radius + self.margin - sd).clamp(min=0)
 
     def __call__(self, plans: Tensor) -> Tensor:
-        b = plans.shape[0]
+        """The cost (B, K). Which (plan, step, agent) penetrate at all is found without
+        gradient; only those are recomputed with it (the others add 0 and a 0 gradient)."""
+        b, k = plans.shape[:2]
         if self.valid.shape[1] == 0:
-            return plans.new_zeros(plans.shape[:2])
+            return plans.new_zeros((b, k))
         direction = travel_direction(plans)[:, :, self.stride - 1::self.stride]
         plans = plans[:, :, self.stride - 1::self.stride]                 # (B, K, T', 2)
-        idx = self._nearest(plans)                                        # (B, M)
-        rows = torch.arange(b, device=plans.device)[:, None]
-        pos = self.pos.gather(2, idx[:, None, :, None].expand(-1, self.pos.shape[1], -1, 2))
-        cos_sin, half = self.cos_sin[rows, idx], self.half[rows, idx]     # (B, M, 2)
-        valid = self.valid[rows, idx]                                     # (B, M)
-        discs = plans[..., None, :] + self.offsets[:, None] * direction[..., None, :]
-        sd = box_signed_distance(discs[:, :, :, None],                    # (B, K, T, M, D)
-                                 pos[:, None, :, :, None], cos_sin[:, None, None, :, None],
-                                 half[:, None, None, :, None])
-        pen = (self.radius + self.margin - sd).clamp(min=0).square()
-        pen = pen * valid[:, None, None, :, None]
-        return pen.sum(dim=(2, 3, 4)) * (DT * self.stride)
+        with torch.no_grad():
+            idx = self._nearest(plans)                                    # (B, M)
+            rows = torch.arange(b, device=plans.device)[:, None]
+            pos = self.pos.gather(2, idx[:, None, :, None].expand(-1, self.pos.shape[1], -1, 2))
+            cos_sin, half = self.cos_sin[rows, idx], self.half[rows, idx]  # (B, M, 2)
+            valid = self.valid[rows, idx]                                 # (B, M)
+            pen = self._penetration(plans[:, :, :, None], direction[:, :, :, None],
+                                    pos[:, None], cos_sin[:, None, None],
+                                    half[:, None, None])                  # (B, K, T', M, D)
+            hit = ((pen > 0).any(dim=-1) & valid[:, None, None]).nonzero(as_tuple=True)
+        bi, ki, ti, mi = hit
+        pen = self._penetration(plans[bi, ki, ti], direction[bi, ki, ti], pos[bi, ti, mi],
+                                cos_sin[bi, mi], half[bi, mi])            # (H, D)
+        per_hit = pen.square().sum(dim=-1) * (DT * self.stride)
+        return plans.new_zeros(b * k).index_add(0, bi * k + ki, per_hit).reshape(b, k)
 
 
 def point_segment_distance(points: Tensor, a: Tensor, b: Tensor) -> Tensor:
@@ -229,34 +241,43 @@ class OffroadCost:
 
     Drivable: valid map polylines of the lane kind whose lane type is not a bike lane;
     segments join consecutive points of a polyline. Cost per plan: sum over every `stride`-th
-    waypoint (0.4 s by default) of relu(distance to the nearest segment - half lane width)^2
+    waypoint (0.8 s by default) of relu(distance to the nearest segment - half lane width)^2
     * (stride dt), over the waypoints the stored map covers: inside the bounding box of the
-    scene's lane points (grown by the half width), and, where the store kept its maximum of
+    scene's map points (grown by the half width), and, where the store kept its maximum of
     polylines (the nearest ones), nearer the ego than the farthest kept one minus the half
     width. A scene without a drivable lane costs 0.
+
+    The nearest segment is searched among the four beside the waypoint's nearest centreline
+    point of every other point (found without gradient by `torch.cdist`); with points at most
+    2.2 m apart (10 per <= 20 m piece), searched 4.4 m apart, this overestimates the distance
+    by at most sqrt(d^2 + 2.2^2) - d, and only where two lanes are about equally near.
     """
 
     def __init__(self, scene: Mapping[str, Tensor], half_lane_width_m: float = 1.75,
-                 max_segments: int = 32, stride: int = 4) -> None:
+                 stride: int = 8) -> None:
         m = scene["map"]                                                  # (B, P, Q, 17)
+        b, p, q = m.shape[:3]
         drivable = scene["map_valid"] & (m[..., 0, MAP_IS_LANE] > 0.5) \
             & (m[..., 0, MAP_TYPE].round() != LANE_BIKE)                  # (B, P)
         xy = m[..., MAP_X:MAP_Y + 1]
-        self.a = xy[:, :, :-1].flatten(1, 2)                              # (B, S, 2)
-        self.b = xy[:, :, 1:].flatten(1, 2)
-        q = m.shape[2] - 1
-        self.valid = drivable[:, :, None].expand(-1, -1, q).flatten(1, 2)  # (B, S)
-        self.has_lane = self.valid.any(dim=1)                             # (B,)
+        # Segment j of polyline i joins points j and j + 1; the last point of a polyline
+        # repeats itself (a zero-length segment), so each point n has segments n - 1 and n.
+        nxt = torch.cat([xy[:, :, 1:], xy[:, :, -1:]], dim=2)
+        self.a, self.b = xy.flatten(1, 2), nxt.flatten(1, 2)              # (B, P*Q, 2)
+        # the search looks at every other point: the segments beside the nearest one
+        # (2 on each side) hold the nearest segment along that polyline
+        self.q = q
+        self.points = torch.where(drivable[..., None, None], xy, _BIG)[:, :, ::2].flatten(1, 2)
+        self.has_lane = drivable.any(dim=1)                               # (B,)
         self.half_width = half_lane_width_m
-        self.max_segments = max_segments
         self.stride = stride
-        pts = xy.flatten(1, 2)                                            # (B, P*Q, 2)
-        ok = scene["map_valid"][:, :, None].expand(-1, -1, m.shape[2]).flatten(1, 2)[..., None]
+        pts = xy.flatten(1, 2)
+        ok = scene["map_valid"][:, :, None].expand(-1, -1, q).flatten(1, 2)[..., None]
         self.lo = torch.where(ok, pts, _BIG).amin(dim=1) - half_lane_width_m   # (B, 2)
         self.hi = torch.where(ok, pts, -_BIG).amax(dim=1) + half_lane_width_m
-        full = scene["map_valid"].all(dim=1)
-        near = torch.where(ok[..., 0], pts.norm(dim=-1), 0.0).reshape(m.shape[:3]).amin(-1)
+        near = xy.norm(dim=-1).amin(dim=-1)                               # (B, P)
         far = torch.where(scene["map_valid"], near, 0.0).amax(dim=1)      # (B,)
+        full = scene["map_valid"].all(dim=1)
         self.radius = torch.where(full, far - half_lane_width_m, torch.full_like(far, _BIG))
 
     def covered(self, points: Tensor) -> Tensor:
@@ -266,24 +287,23 @@ class OffroadCost:
         inside = ((points >= lo) & (points <= hi)).all(dim=-1)
         return inside & (points.norm(dim=-1) < self.radius.reshape(shape))
 
-    def _nearest(self, plans: Tensor) -> Tensor:
-        """Indices (B, M) of the segments nearest the scene's plans (every 2 s)."""
-        with torch.no_grad():
-            coarse = plans[:, :, 19::20].flatten(1, 2)                    # (B, K*4, 2)
-            d = point_segment_distance(coarse[:, :, None], self.a[:, None], self.b[:, None])
-            d = d.amin(dim=1).masked_fill(~self.valid, _BIG)              # (B, S)
-        return d.topk(min(self.max_segments, d.shape[1]), dim=1, largest=False).indices
-
     def distance(self, plans: Tensor) -> Tensor:
         """Distance (B, K, T) of each waypoint of plans (B, K, T, 2) to the nearest drivable
-        centreline segment among the `max_segments` nearest the scene's plans."""
-        if self.a.shape[1] == 0:
-            return plans.new_full(plans.shape[:3], _BIG)
-        idx = self._nearest(plans)
-        rows = torch.arange(plans.shape[0], device=plans.device)[:, None]
-        a, b, valid = self.a[rows, idx], self.b[rows, idx], self.valid[rows, idx]
-        d = point_segment_distance(plans[..., None, :], a[:, None, None], b[:, None, None])
-        return d.masked_fill(~valid[:, None, None], _BIG).amin(dim=-1)
+        centreline segment (see the class docstring); _BIG without a drivable lane."""
+        b, k, t = plans.shape[:3]
+        flat = plans.reshape(b, k * t, 2)
+        with torch.no_grad():
+            near = torch.cdist(flat.to(self.points.dtype), self.points).argmin(dim=-1)
+            per = (self.q + 1) // 2                                       # searched per polyline
+            line, j = near // per, 2 * (near % per)                       # point j of polyline
+            offsets = torch.arange(-2, 2, device=plans.device)
+            j = (j[..., None] + offsets).clamp(0, self.q - 1)            # segments j-2 .. j+1
+            seg = line[..., None] * self.q + j                            # (B, K*T, 4)
+        rows = torch.arange(b, device=plans.device)[:, None, None]
+        a, e = self.a[rows, seg], self.b[rows, seg]                       # (B, K*T, 2C, 2)
+        d = point_segment_distance(flat[:, :, None], a, e).amin(dim=-1)
+        d = torch.where(self.has_lane[:, None], d, torch.full_like(d, _BIG))
+        return d.reshape(b, k, t)
 
     def __call__(self, plans: Tensor) -> Tensor:
         plans = plans[:, :, self.stride - 1::self.stride]                 # (B, K, T', 2)

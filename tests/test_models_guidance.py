@@ -86,12 +86,13 @@ def test_collision_value_and_gradient_in_front_of_a_parked_car():
     torch.testing.assert_close(g[..., 0], torch.full((1, 1, 80), 2 * pen * DT, dtype=F64))
     torch.testing.assert_close(g[..., 1], torch.zeros(1, 1, 80, dtype=F64))
     assert float(cost(_static(x - 1.0))) == 0.0                 # 2 m short: clear
-    # every 2nd step (the default), each weighs 0.2 s: the same total, the gradient on them
-    every2 = CollisionCost(_scene([PARKED]), 4.8, 2.0, margin_m=0.3)
-    assert float(every2(_static(x))) == pytest.approx(80 * pen ** 2 * DT, rel=1e-9)
-    g2 = _grad(every2, _static(x))[0, 0, :, 0]
-    torch.testing.assert_close(g2[1::2], torch.full((40,), 2 * pen * 2 * DT, dtype=F64))
-    assert float(g2[0::2].abs().max()) < 1e-12
+    # every 4th step (the default), each weighs 0.4 s: the same total, the gradient on them
+    every4 = CollisionCost(_scene([PARKED]), 4.8, 2.0, margin_m=0.3)
+    assert float(every4(_static(x))) == pytest.approx(80 * pen ** 2 * DT, rel=1e-9)
+    g4 = _grad(every4, _static(x))[0, 0, :, 0]
+    torch.testing.assert_close(g4[3::4], torch.full((20,), 2 * pen * 4 * DT, dtype=F64))
+    g4[3::4] = 0
+    assert float(g4.abs().max()) < 1e-12
 
 
 def test_collision_through_a_parked_car_and_around_it():
@@ -127,7 +128,7 @@ def test_offroad_value_and_gradient_off_the_lane():
     torch.testing.assert_close(_grad(cost, off)[..., 1],
                                torch.full((1, 1, 80), 2 * 1.25 * DT, dtype=F64))
     assert float(cost(_straight(8.0, y=1.0))) == 0.0
-    # every 4th waypoint (the default), each weighs 0.4 s
+    # every 8th waypoint (the default), each weighs 0.8 s
     assert float(OffroadCost(scene)(off)) == pytest.approx(80 * 1.25 ** 2 * DT, rel=1e-9)
     # beyond the mapped area (past the lanes' end at x = 100 m) nothing is judged
     assert float(cost(off + torch.tensor([120.0, 0.0], dtype=F64))) == 0.0

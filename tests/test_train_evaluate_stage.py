@@ -125,7 +125,8 @@ def test_evaluate_scores_in_metres_against_the_stored_future(trained, capsys):
     (d,) = _only(trained, "evaluate")
     m = _manifest(d)
     assert {"results.parquet", "summary.json", "tables.md", "fanout.png",
-            "sampler_sweep.png", "error_by_maneuver.png"} <= set(m["files"])
+            "sampler_sweep.png", "error_by_maneuver.png", "guidance_tradeoff.png",
+            "fanout_guidance.png"} <= set(m["files"])
     results = pl.read_parquet(d / "results.parquet")
     n = m["counts"]["samples"]
     assert results.height == n * m["counts"]["runs"] * 2  # K = 20 and K = 6
@@ -157,7 +158,7 @@ def test_evaluate_scores_in_metres_against_the_stored_future(trained, capsys):
     both = k20.join(k6, on=["goal", "num_steps"], suffix="_6")
     assert (both["min_ade"] <= both["min_ade_6"] + 1e-12).all()  # more samples, lower min
     summary = json.loads((d / "summary.json").read_text())
-    assert set(summary["experiments"]) == {"main", "sweep", "ablation"}
+    assert set(summary["experiments"]) == {"main", "sweep", "ablation", "guidance"}
     capsys.readouterr()
     assert _run("show", "evaluate", "--artifacts", trained) == 0
     lineage = [line.strip() for line in capsys.readouterr().out.splitlines() if "<-" in line]
@@ -189,6 +190,36 @@ def test_evaluate_on_an_old_store_says_the_safety_columns_need_a_rebuild(trained
     results = pl.read_parquet(d / "results.parquet")
     assert results["collision_rate"].is_nan().all() and results["min_ade"].is_finite().all()
     assert "No safety columns" in (d / "tables.md").read_text()
+
+
+def test_evaluate_guidance_experiment(trained, tmp_path):
+    """experiment=guidance: the route model unguided (the main table's run, the same
+    numbers) and at each weight; the trade-off table and figures; a chosen weight that is
+    not a scored one is a config error."""
+    art = tmp_path / "art"
+    shutil.copytree(trained, art, ignore=shutil.ignore_patterns("evaluate"))
+    common = ["--artifacts", art, "--set", "train.preset=demo", "--set", "evaluate.num_steps=5",
+              "--set", "evaluate.k=4", "--set", "evaluate.k_womd=2", "--no-progress"]
+    assert _run("run", "evaluate", *common, "--set", "evaluate.experiment=guidance",
+                "--set", "evaluate.guidance_weights=[0, 2]", "--set",
+                "evaluate.guidance_chosen=2", "--set", "evaluate.guidance_active_fraction=0.4"
+                ) == 0
+    assert _run("run", "evaluate", *common, "--set", "evaluate.experiment=main") == 0
+    guided_dir, main_dir = sorted(_only(art, "evaluate"), key=lambda p: _manifest(p)["created"])
+    m = _manifest(guided_dir)
+    assert {"guidance_tradeoff.png", "fanout_guidance.png"} <= set(m["files"])
+    assert m["counts"]["runs"] == 2
+    assert "## guidance" in (guided_dir / "tables.md").read_text()
+    results = pl.read_parquet(guided_dir / "results.parquet").filter(pl.col("k") == 4)
+    unguided = results.filter(pl.col("guidance") == 0.0)
+    main_route = pl.read_parquet(main_dir / "results.parquet").filter(
+        (pl.col("k") == 4) & (pl.col("method") == "diffusion"))
+    np.testing.assert_array_equal(unguided["min_ade"].to_numpy(),
+                                  main_route["min_ade"].to_numpy())
+    guided = results.filter(pl.col("guidance") == 2.0)
+    assert not np.array_equal(guided["min_ade"].to_numpy(), unguided["min_ade"].to_numpy())
+    assert _run("run", "evaluate", *common, "--set", "evaluate.experiment=guidance",
+                "--set", "evaluate.guidance_chosen=3") == 2
 
 
 def test_evaluate_refuses_a_missing_model_and_the_testing_split(data, trained, capsys):

@@ -6,13 +6,16 @@ Experiments (`evaluate.experiment`):
     sweep     the route model with DDIM N in `sweep_steps`: accuracy and time per scene
     ablation  no goal (the route model's goal-dropout path, and its goal embedding zeroed),
               the endpoint model, the route model
-    all       the three
+    guidance  the route model with cost guidance (models.guidance) at each weight of
+              `guidance_weights` (0 = unguided): the trade-off of safety, minADE and time
+    all       the four
 
 The models are the newest train artifacts of each kind on the same latents artifact and
 with `evaluate.train_preset`. Outputs: `results.parquet` (one row per sample x run x K:
 every metric, the safety columns of models.safety (NaN on a features artifact without the
 evaluation-only arrays), the maneuver, wall time per scene), `summary.json`, `tables.md`, and the
-figures `fanout.png`, `sampler_sweep.png`, `error_by_maneuver.png`.
+figures `fanout.png`, `sampler_sweep.png`, `error_by_maneuver.png`,
+`guidance_tradeoff.png` and `fanout_guidance.png`.
 """
 
 from __future__ import annotations
@@ -35,7 +38,8 @@ from models.checkpoint import CheckpointError, load_checkpoint, restore_model
 from models.evaluation import (EVAL_ARRAYS, SAFETY_ARRAYS, SAFETY_METRICS, Predict, bc_predict,
                                constant_velocity_predict, diffusion_predict, evaluate,
                                ground_truth_predict)
-from models.figures import plot_by_maneuver, plot_fanout, plot_sweep
+from models.figures import plot_by_maneuver, plot_fanout, plot_guidance_tradeoff, plot_sweep
+from models.guidance import GuidanceConfig, GuidanceSchedule
 from models.planner import Planner
 from pipelines import selection
 from pipelines.artifacts import ArtifactStore, ArtifactWriter, Manifest
@@ -63,16 +67,21 @@ class RunSpec:
     goal_mode: str     # "use", "drop" (no-goal embedding), "zero" (zeroed goal embedding)
     sampler: str
     num_steps: int
+    guidance: float = 0.0  # the cost-guidance weight w (0: unguided)
 
     @property
     def key(self) -> str:
-        return f"{self.method}|{self.variant}|{self.goal}|{self.sampler}|{self.num_steps}"
+        key = f"{self.method}|{self.variant}|{self.goal}|{self.sampler}|{self.num_steps}"
+        return key + (f"|guided {self.guidance:g}" if self.guidance else "")
 
 
 def check_config(section: dict[str, Any]) -> None:
     if section["k_womd"] > section["k"]:
         raise ConfigError(f"evaluate.k_womd: must be <= evaluate.k ({section['k']}), got "
                           f"{section['k_womd']}")
+    if section["guidance_chosen"] not in [0.0, *section["guidance_weights"]]:
+        raise ConfigError(f"evaluate.guidance_chosen: must be one of evaluate.guidance_weights "
+                          f"{section['guidance_weights']}, got {section['guidance_chosen']}")
 
 
 def experiments(config: dict[str, Any]) -> dict[str, list[RunSpec]]:
@@ -90,6 +99,8 @@ def experiments(config: dict[str, Any]) -> dict[str, list[RunSpec]]:
                              s, n),
                      RunSpec("diffusion", "diffusion_endpoint", "endpoint", "use", s, n),
                      route],
+        "guidance": [route] + [replace(route, guidance=w)
+                               for w in sorted(set(config["guidance_weights"]) - {0.0})],
     }
     chosen = list(plan) if config["experiment"] == "all" else [config["experiment"]]
     return {name: plan[name] for name in chosen}
@@ -193,9 +204,22 @@ def _predictor(run: RunSpec, loaded: dict[str, Any], config: dict[str, Any]) -> 
     if run.method == "bc_mlp":
         return bc_predict(model, run.goal_mode)
     planner = Planner(model, codec, run.sampler, config["eta"], config["clip_sample"])
+    guidance = guidance_config(config).scaled(run.guidance) if run.guidance else None
     return diffusion_predict(planner, config["k"], run.num_steps, config["seed"],
                              run.goal_mode, config["init_noise_scale"],
-                             config["cfg_weight"])
+                             config["cfg_weight"], guidance, model.config.goal)
+
+
+def guidance_config(config: dict[str, Any]) -> GuidanceConfig:
+    """The cost guidance of the `evaluate.guidance_*` keys, at weight w = 1."""
+    return GuidanceConfig(
+        collision=config["guidance_collision"], offroad=config["guidance_offroad"],
+        route=config["guidance_route"], comfort=config["guidance_comfort"],
+        half_lane_width_m=config["guidance_half_lane_width_m"],
+        schedule=GuidanceSchedule(step_size=config["guidance_step_size"],
+                                  inner_steps=config["guidance_inner_steps"],
+                                  active_fraction=config["guidance_active_fraction"],
+                                  max_step_m=config["guidance_max_step_m"]))
 
 
 def _load_models(ctx: RunContext, models: dict[str, Manifest], device: torch.device
@@ -246,7 +270,7 @@ def _evaluate(ctx: RunContext, out: Path, config: dict[str, Any], features: Mani
             frame = index.select("sample_id", "sample_index", "maneuver").with_columns(
                 pl.lit(r.method).alias("method"), pl.lit(r.goal).alias("goal"),
                 pl.lit(r.sampler).alias("sampler"), pl.lit(r.num_steps).alias("num_steps"),
-                pl.lit(k).alias("k"),
+                pl.lit(k).alias("k"), pl.lit(r.guidance).alias("guidance"),
                 pl.lit(models[r.variant].ref if r.variant else None, pl.String).alias("model"),
                 *[pl.Series(name, metrics[k][name]) for name in METRICS],
                 pl.Series("wall_time_per_scene_s", times))
@@ -259,8 +283,11 @@ def _evaluate(ctx: RunContext, out: Path, config: dict[str, Any], features: Mani
     results = pl.concat(frames).with_columns(pl.lit(config["split"]).alias("split"))
     results.write_parquet(out / "results.parquet")
     experiments = {name: [r.key for r in rs] for name, rs in plan.items()}
-    (out / "tables.md").write_text(experiment_tables(experiments, summary, ks) + "\n\n"
-                                   + safety_tables(experiments, summary, ks) + "\n\n"
+    guided = ("\n\n" + guidance_table(experiments["guidance"], summary, config["k"],
+                                      config["guidance_chosen"])
+              if "guidance" in experiments else "")
+    (out / "tables.md").write_text(experiment_tables(experiments, summary, ks) + guided
+                                   + "\n\n" + safety_tables(experiments, summary, ks) + "\n\n"
                                    + _maneuver_table(results, config["k"]) + "\n")
     (out / "summary.json").write_text(json.dumps(
         {"experiments": experiments, "runs": summary}, indent=2, allow_nan=True) + "\n")
@@ -278,7 +305,8 @@ def _mean(series: pl.Series) -> float | None:
 
 def _summarise(frame: pl.DataFrame, r: RunSpec, k: int, times: np.ndarray) -> dict[str, Any]:
     row: dict[str, Any] = {"method": r.method, "goal": r.goal, "sampler": r.sampler,
-                           "num_steps": r.num_steps, "k": k, "n": frame.height}
+                           "num_steps": r.num_steps, "k": k, "n": frame.height,
+                           "guidance": r.guidance}
     for name in METRICS:
         row[name] = _mean(frame[name])
         row[f"n_{name}"] = int(frame[name].is_not_nan().sum())
@@ -335,7 +363,9 @@ def safety_tables(experiments: dict[str, list[str]], runs: dict[str, dict],
     lines += ["## safety (share of the K plans; comfort peaks in m/s^2, m/s^3, mean over "
               "plans)", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
     for k in ks:
-        for keys in experiments.values():
+        for name, keys in experiments.items():
+            if name == "guidance":  # in the guidance table
+                continue
             for key in keys:
                 row = runs[f"{key}|{k}"]
                 if (key, k) in seen:
@@ -371,6 +401,51 @@ def safety_line(experiments: dict[str, list[str]], runs: dict[str, dict], k: int
             f"{near['n']} samples have an agent within 10 m of the logged path")
 
 
+GUIDANCE_COLUMNS = (("min_ade", "minADE"), ("min_fde", "minFDE"),
+                    ("collision_rate", "collision"), ("offroad_rate", "off-road"),
+                    ("unsafe", "collision + off-road"), ("uncomfortable_rate", "uncomfortable"),
+                    ("collision_best", "best plan collides"),
+                    ("offroad_best", "best plan off-road"), ("ms_per_scene", "ms/scene"))
+
+
+def guidance_rows(keys: list[str], runs: dict[str, dict], k: int) -> list[dict[str, Any]]:
+    """The guidance experiment's rows at K = k, by weight, each with `unsafe` (collision +
+    off-road share of the plans) and the changes against the unguided row (w = 0):
+    `d_min_ade` and `d_unsafe` (relative), `time_ratio`."""
+    rows = sorted((dict(runs[f"{key}|{k}"]) for key in keys), key=lambda r: r["guidance"])
+    for r in rows:
+        c, o = r.get("collision_rate"), r.get("offroad_rate")
+        r["unsafe"] = None if c is None or o is None else c + o
+    base = rows[0]
+
+    def rel(r: dict, name: str) -> float | None:
+        b = base.get(name)
+        return None if r.get(name) is None or not b else r[name] / b - 1
+    for r in rows:
+        r["d_min_ade"], r["d_unsafe"] = rel(r, "min_ade"), rel(r, "unsafe")
+        r["time_ratio"] = r["ms_per_scene"] / base["ms_per_scene"]
+    return rows
+
+
+def guidance_table(keys: list[str], runs: dict[str, dict], k: int, chosen: float) -> str:
+    """Markdown: the guidance trade-off (K = k), one row per weight w; * marks `chosen`."""
+    heads = ["w"] + [h for _, h in GUIDANCE_COLUMNS] + ["minADE vs w = 0",
+                                                        "collision + off-road vs w = 0",
+                                                        "time vs w = 0"]
+    lines = [f"## guidance (K = {k}; rates: share of the K plans; w = 0: unguided)", "",
+             "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+    for r in guidance_rows(keys, runs, k):
+        mark = " *" if r["guidance"] == chosen else ""
+        pct = [("-" if r[c] is None else f"{100 * r[c]:+.1f}%") for c in ("d_min_ade",
+                                                                          "d_unsafe")]
+        lines.append("| " + " | ".join(
+            [f"{r['guidance']:g}{mark}"]
+            + [_fmt(r.get(c), 1 if c == "ms_per_scene" else 3) for c, _ in GUIDANCE_COLUMNS]
+            + pct + [f"{r['time_ratio']:.2f}x"]) + " |")
+    lines += ["", f"* the chosen weight (evaluate.guidance_chosen = {chosen:g})."]
+    return "\n".join(lines)
+
+
 def _maneuver_table(results: pl.DataFrame, k: int) -> str:
     by_man = (results.filter(pl.col("k") == k)
               .group_by("method", "goal", "sampler", "num_steps", "maneuver")
@@ -402,6 +477,9 @@ def _figures(out: Path, plan, summary, results: pl.DataFrame, arrays, index: pl.
         by_pos = dict(enumerate(index.iter_rows(named=True)))
         titles = [f"{by_pos[p]['sample_id']} ({by_pos[p]['maneuver']})" for p in fan_pos]
         written.append(plot_fanout(scenes, list(panels), samples_, titles, out / "fanout.png"))
+    if "guidance" in plan:
+        written += _guidance_figures(out, plan["guidance"], summary, arrays, index, fan_pos,
+                                     kept, config)
     if "main" in plan:
         table: dict[str, dict[str, float]] = {}
         main = results.filter(pl.col("k") == k)
@@ -414,3 +492,22 @@ def _figures(out: Path, plan, summary, results: pl.DataFrame, arrays, index: pl.
             table[r.method] = dict(zip(agg["maneuver"].to_list(), agg["min_ade"].to_list()))
         written.append(plot_by_maneuver(table, out / "error_by_maneuver.png"))
     return [p.name for p in written]
+
+
+def _guidance_figures(out: Path, runs: list[RunSpec], summary, arrays, index: pl.DataFrame,
+                      fan_pos: list[int], kept: dict, config: dict[str, Any]) -> list[Path]:
+    rows = guidance_rows([r.key for r in runs], summary, config["k"])
+    written = [plot_guidance_tradeoff(rows, config["guidance_chosen"],
+                                      out / "guidance_tradeoff.png")]
+    chosen = next((r for r in runs if r.guidance == config["guidance_chosen"]), None)
+    if fan_pos and chosen is not None and chosen.guidance:
+        panels = {"route, unguided": runs[0],
+                  f"route, guided w = {chosen.guidance:g}": chosen}
+        scenes = [{name: a[p] for name, a in arrays.items()} for p in fan_pos]
+        samples_ = {(i, name): kept[r.key][p] for name, r in panels.items()
+                    for i, p in enumerate(fan_pos)}
+        by_pos = {int(r["sample_index"]): r for r in index.iter_rows(named=True)}
+        titles = [f"{by_pos[p]['sample_id']} ({by_pos[p]['maneuver']})" for p in fan_pos]
+        written.append(plot_fanout(scenes, list(panels), samples_, titles,
+                                   out / "fanout_guidance.png", agents=True))
+    return written
