@@ -65,10 +65,10 @@ class GuidanceSchedule:
     z_t towards the guided z0.
     """
 
-    step_size: float = 0.05
+    step_size: float = 0.005
     inner_steps: int = 1
     active_fraction: float = 0.2
-    max_step_m: float = 1.0
+    max_step_m: float = 3.0
 
     def __post_init__(self) -> None:
         if self.step_size < 0 or self.inner_steps < 1 or self.max_step_m <= 0:

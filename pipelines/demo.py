@@ -21,7 +21,7 @@ from pipelines.execution import Execution, shared_clients
 from pipelines.plots import plot_store_samples
 from pipelines.stages import STAGES
 from pipelines.stages import train as train_stage
-from pipelines.stages.evaluate import experiment_tables, safety_line
+from pipelines.stages.evaluate import experiment_tables, guidance_table, safety_line
 from pipelines.stages.base import RunContext
 from womd_curation.sources import HELDOUT_SPLIT
 from womd_curation.synthetic import SyntheticConfig, generate_shards
@@ -94,6 +94,9 @@ def _summary(ctx: RunContext, manifests: dict, figures: list[Path]) -> list[str]
         lines.append(safety_line(summary["experiments"], summary["runs"], e.config["k"]))
         lines += ["", experiment_tables(summary["experiments"], summary["runs"],
                                         [e.config["k"]])]
+        if "guidance" in summary["experiments"]:
+            lines += ["", guidance_table(summary["experiments"]["guidance"], summary["runs"],
+                                         e.config["k"], e.config["guidance_chosen"])]
     return lines
 
 

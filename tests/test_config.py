@@ -40,11 +40,11 @@ PAPER = {
                  "k_womd": 6, "sampler": "ddim", "num_steps": 100,
                  "sweep_steps": [10, 20, 50, 100, 200], "eta": 0.0, "clip_sample": True,
                  "init_noise_scale": 0.8, "cfg_weight": 0.0,
-                 "guidance_weights": [0.0, 0.5, 1.0, 2.0, 4.0], "guidance_chosen": 1.0,
+                 "guidance_weights": [0.0, 0.25, 1.0, 4.0, 16.0], "guidance_chosen": 1.0,
                  "guidance_collision": 1.0, "guidance_offroad": 1.0, "guidance_route": 0.0,
                  "guidance_comfort": 0.0, "guidance_half_lane_width_m": 1.75,
-                 "guidance_step_size": 0.05, "guidance_inner_steps": 1,
-                 "guidance_active_fraction": 0.2, "guidance_max_step_m": 1.0, "seed": 0,
+                 "guidance_step_size": 0.005, "guidance_inner_steps": 1,
+                 "guidance_active_fraction": 0.2, "guidance_max_step_m": 3.0, "seed": 0,
                  "batch_scenes": 64, "max_samples": 0, "fanout_scenes": 3, "selection": ""},
 }
 

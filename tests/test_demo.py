@@ -13,6 +13,7 @@ def test_demo_runs_every_stage_and_summarises(tmp_path, capsys):
     assert "records read" in out and "samples written" in out and "of the variance" in out
     assert len(list((tmp_path / "figures").glob("sample_*.png"))) == 6
     assert "## main" in out and "## sweep" in out and "## ablation" in out
+    assert "## guidance" in out and "guidance_tradeoff.png" in out
     assert "constant_velocity" in out and "bc_mlp" in out and "none (goal dropout)" in out
     safety = [x for x in out.splitlines() if x.startswith("safety    ")]
     assert len(safety) == 1 and "ground_truth " in safety[0] and "diffusion " in safety[0]

@@ -327,7 +327,8 @@ def _fmt(v: Any, digits: int = 3) -> str:
 
 def experiment_tables(experiments: dict[str, list[str]], runs: dict[str, dict],
                       ks: list[int]) -> str:
-    """Markdown tables of summary.json: experiments {name: [run key]}, runs {"key|K": row}."""
+    """Markdown tables of summary.json: experiments {name: [run key]}, runs {"key|K": row}.
+    The guidance experiment has its own table (:func:`guidance_table`)."""
     cols = ("method", "goal", "sampler", "num_steps", "k", "min_ade", "min_fde", "miss",
             "min_fde_3s", "min_fde_5s", "min_fde_8s", "miss_8s", "mean_ade", "spread",
             "ms_per_scene")
@@ -335,6 +336,8 @@ def experiment_tables(experiments: dict[str, list[str]], runs: dict[str, dict],
              "minFDE@3s", "@5s", "@8s", "WOMD MR@8s", "mean ADE", "spread", "ms/scene")
     parts = []
     for name, keys in experiments.items():
+        if name == "guidance":
+            continue
         lines = [f"## {name}", "", "| " + " | ".join(heads) + " |",
                  "|" + "---|" * len(heads)]
         for k in ks:
