@@ -94,18 +94,19 @@ class ComfortLimits:
 @dataclass(frozen=True)
 class GuidanceConfig:
     """Weights of the four costs and their geometry; `scale` multiplies every weight (the
-    guidance weight w of the trade-off curve). A weight of 0 leaves that cost out."""
+    guidance weight w of the trade-off curve). A weight of 0 leaves that cost out. The
+    defaults are evaluate's (chosen on validation, see the README)."""
 
     collision: float = 1.0
     offroad: float = 1.0
-    route: float = 0.0
-    comfort: float = 0.0
+    route: float = 0.25
+    comfort: float = 0.01
     scale: float = 1.0
     ego_length_m: float = 4.8
     ego_width_m: float = 2.0
     collision_margin_m: float = 0.3
     max_agents: int = 4
-    half_lane_width_m: float = 1.75
+    half_lane_width_m: float = 1.5
     route_tolerance_m: float = 0.5
     comfort_limits: ComfortLimits = ComfortLimits()
     schedule: GuidanceSchedule = field(default_factory=GuidanceSchedule)
