@@ -40,7 +40,7 @@ PAPER = {
                  "k_womd": 6, "sampler": "ddim", "num_steps": 100,
                  "sweep_steps": [10, 20, 50, 100, 200], "eta": 0.0, "clip_sample": True,
                  "init_noise_scale": 0.8, "cfg_weight": 0.0,
-                 "guidance_weights": [0.0, 0.25, 1.0, 4.0, 16.0], "guidance_chosen": 1.0,
+                 "guidance_weights": [0.0, 0.25, 1.0, 4.0, 16.0], "guidance_chosen": 4.0,
                  "guidance_collision": 1.0, "guidance_offroad": 1.0, "guidance_route": 0.25,
                  "guidance_comfort": 0.01, "guidance_half_lane_width_m": 1.5,
                  "guidance_step_size": 0.005, "guidance_inner_steps": 1,
