@@ -76,9 +76,18 @@ def scheduler(server):
         yield cluster.scheduler_address
 
 
-def _only(art: Path, stage: str) -> dict:
+def _only_dir(art: Path, stage: str) -> Path:
     (d,) = [p for p in (art / stage).iterdir() if not p.name.startswith(".")]
-    return json.loads((d / "manifest.json").read_text())
+    return d
+
+
+def _only(art: Path, stage: str) -> dict:
+    return json.loads((_only_dir(art, stage) / "manifest.json").read_text())
+
+
+def _data_files(manifest: dict) -> dict:
+    """The manifest's files but the dataset card (which names its source)."""
+    return {k: v for k, v in manifest["files"].items() if k not in ("CARD.md", "card.json")}
 
 
 def test_discovery_follows_the_local_rules(server):
@@ -111,8 +120,16 @@ def test_curate_and_features_from_the_bucket_give_the_local_bytes(server, schedu
     assert server.stats.object_gets > 0
     for stage in ("curate", "features"):
         local, remote = _only(tmp_path / "local", stage), _only(tmp_path / "s3", stage)
-        assert remote["files"] == local["files"], stage
+        assert _data_files(remote) == _data_files(local), stage
         assert remote["counts"] == local["counts"], stage
+    # The dataset card names its source (curate@FP, the shards' digests root: sha256 locally,
+    # the store's identity for objects), so it differs exactly there.
+    cards = [json.loads((_only_dir(tmp_path / where, "features") / "card.json").read_text())
+             for where in ("local", "s3")]
+    for card in cards:
+        card.pop("curation").pop("artifact")
+        card["source_shards"].pop("digests_root")
+    assert cards[0] == cards[1]
     m = _only(tmp_path / "s3", "curate")
     assert m["extra"]["input_root"] == url
     for rec, loc in zip(m["inputs"]["shards"],
