@@ -18,6 +18,7 @@ pytest.importorskip("moto.server", reason="moto[server] (a test dependency) is n
 
 from pipelines.artifacts import ArtifactError, ArtifactStore  # noqa: E402
 from pipelines.artifacts import transfer  # noqa: E402
+from pipelines.artifacts.remote import RemoteStore  # noqa: E402
 from pipelines.cli import main  # noqa: E402
 from tests._s3server import S3Server  # noqa: E402
 from womd_curation.synthetic import SyntheticConfig, generate_shards  # noqa: E402
@@ -299,7 +300,7 @@ def test_pull_of_an_absent_artifact_is_one_line(pushed, tmp_path, capsys):
     (err,) = _errors(capsys)
     assert "no artifact matches train at s3://" in err
     with pytest.raises(ArtifactError):
-        transfer.RemoteStore(pushed).resolve("features@zz")
+        RemoteStore(pushed).resolve("features@zz")
 
 
 def test_an_interrupted_pull_resumes_with_the_files_already_verified(server, chain, pushed,
@@ -307,7 +308,7 @@ def test_an_interrupted_pull_resumes_with_the_files_already_verified(server, cha
     _, store = chain
     m = store.latest("features")
     here = ArtifactStore(tmp_path / "art")
-    fs = transfer.RemoteStore(pushed).fs
+    fs = RemoteStore(pushed).fs
     real, calls = fs.get_file, []
 
     def flaky(*a, **kw):
@@ -335,7 +336,7 @@ def test_a_folder_is_a_store_too(chain, tmp_path):
     m = store.latest("pca")
     shared = tmp_path / "shared"
     assert transfer.push(store, str(shared), [m]).sent == len(m.files)
-    assert transfer.RemoteStore(str(shared)).lineage_only() == sorted(
+    assert RemoteStore(str(shared)).lineage_only() == sorted(
         p.ref for _, _, p in store.lineage(m))  # stats, features, curate: manifests only
     here = ArtifactStore(tmp_path / "art")
     transfer.pull(here, str(shared), "pca")

@@ -22,31 +22,28 @@ keyed by its sha256 (a rerun keeps those already verified), checks size and sha2
 arrival (a damaged object is a one-line error naming it; nothing is committed), and commits
 the artifact under the source manifest, byte for byte, so fingerprints and
 ``pipelines verify`` are those of the source.
+
+The read side of a remote store (list, resolve, lineage, verify) is
+``pipelines.artifacts.remote``; this module writes (push) and copies back (pull).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import logging
 import os
 import threading
 from collections.abc import Callable, Iterable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
 from pipelines.artifacts.errors import ArtifactError, ArtifactNotFoundError
-from pipelines.artifacts.fingerprints import FP_RE, PREFIX_RE, STAGE_RE, fingerprint
 from pipelines.artifacts.manifest import MANIFEST_NAME, Manifest
+from pipelines.artifacts.remote import LINEAGE_DIR, RemoteStore, identity, run_all
 from pipelines.artifacts.store import ArtifactStore
 from womd_curation import storage
 
-log = logging.getLogger(__name__)
-
-LINEAGE_DIR = ".lineage"
 LEDGER_EVERY = 32  # files sent between two writes of the digest record
-THREADS = 8  # concurrent object requests (small Zarr chunks are latency-bound)
 _IN_MEMORY = 256 * 2**20  # files up to this size are read once for hashing and sending
 
 
@@ -68,180 +65,6 @@ class TransferReport:
         return (f"{len(self.artifacts)} artifact(s) transferred, {len(self.unchanged)} already "
                 f"there; {self.sent} file(s) sent ({self.bytes / 1e6:.1f} MB), {self.skipped} "
                 f"already at the destination ({self.checked} read back to check)")
-
-
-def _fs_root(url: str) -> tuple[Any, str]:
-    if storage.is_url(url):
-        fs, path = storage.filesystem(url)
-        return fs, path.rstrip("/")
-    import fsspec
-
-    return fsspec.filesystem("file", auto_mkdir=True), os.path.abspath(storage.local_path(url))
-
-
-def _identity(url: str, info: dict[str, Any]) -> str | None:
-    from pipelines.artifacts.digests import object_identity
-
-    ident = object_identity(url, info)
-    if ident is not None:
-        return f"{ident[0]}:{ident[1]}"
-    for key in ("mtime", "LastModified", "updated", "created"):
-        if info.get(key) not in (None, ""):
-            return f"{key}:{info[key]}"
-    return None
-
-
-class RemoteStore:
-    """The committed artifacts under an fsspec URL or a folder (read side of push/pull)."""
-
-    def __init__(self, url: str) -> None:
-        self.url = str(url).rstrip("/")
-        self.fs, self.root = _fs_root(self.url)
-
-    def __repr__(self) -> str:
-        return f"RemoteStore({storage.redact(self.url)!r})"
-
-    def key(self, *parts: str) -> str:
-        return "/".join([self.root, *parts])
-
-    def artifact_url(self, stage: str, fp: str) -> str:
-        """The URL of an artifact's folder (for reading it in place)."""
-        return storage.join(self.url, f"{stage}/{fp}") if storage.is_url(self.url) else \
-            os.path.join(self.root, stage, fp)
-
-    def _read_manifest(self, key: str, stage: str, fp: str) -> Manifest:
-        try:
-            text = self.fs.cat_file(key).decode()
-        except FileNotFoundError:
-            raise ArtifactNotFoundError(f"no artifact {stage}@{fp} at "
-                                        f"{storage.redact(self.url)}") from None
-        except Exception as e:  # noqa: BLE001 - any store error: one line
-            raise ArtifactError(f"cannot read {storage.redact(self.url)}/"
-                                f"{key[len(self.root) + 1:]}: {storage.describe_error(e)}"
-                                ) from None
-        m = Manifest.from_json(text)
-        if (m.stage, m.fingerprint) != (stage, fp):
-            raise ArtifactError(f"bad manifest {key}: it describes {m.ref}")
-        return m
-
-    def load_manifest(self, stage: str, fp: str) -> Manifest:
-        return self._read_manifest(self.key(stage, fp, MANIFEST_NAME), stage, fp)
-
-    def lineage_manifest(self, stage: str, fp: str) -> Manifest | None:
-        """A committed artifact's manifest, else a lineage-only one, else None."""
-        for key in (self.key(stage, fp, MANIFEST_NAME), self.key(LINEAGE_DIR, stage, f"{fp}.json")):
-            try:
-                return self._read_manifest(key, stage, fp)
-            except ArtifactNotFoundError:
-                continue
-        return None
-
-    def exists(self, stage: str, fp: str) -> bool:
-        return self.fs.exists(self.key(stage, fp, MANIFEST_NAME))
-
-    def list_all(self) -> list[Manifest]:
-        """Every committed artifact, by stage then oldest first."""
-        self.fs.invalidate_cache()
-        try:
-            found = self.fs.glob(self.key("*", "*", MANIFEST_NAME))
-        except FileNotFoundError:
-            return []
-        except Exception as e:  # noqa: BLE001
-            raise ArtifactError(f"cannot list {storage.redact(self.url)}: "
-                                f"{storage.describe_error(e)}") from None
-        out = []
-        for key in found:
-            stage, fp = key[len(self.root) + 1:].split("/")[:2]
-            if STAGE_RE.match(stage) and FP_RE.match(fp):
-                try:
-                    out.append(self.load_manifest(stage, fp))
-                except ArtifactError as e:
-                    log.warning("%s", e)
-        out.sort(key=lambda m: (m.stage, m.created_dt, m.fingerprint))
-        return out
-
-    def lineage_only(self) -> list[str]:
-        """``stage@fp`` of the lineage-only manifests (ancestors without their files)."""
-        try:
-            found = self.fs.glob(self.key(LINEAGE_DIR, "*", "*.json"))
-        except FileNotFoundError:
-            return []
-        return sorted(f"{k.split('/')[-2]}@{k.split('/')[-1][:-5]}" for k in found)
-
-    def resolve(self, ref: str) -> Manifest:
-        """``stage@fpprefix`` or ``stage`` (the newest) -> its manifest."""
-        stage, sep, prefix = ref.partition("@")
-        if not STAGE_RE.match(stage) or (sep and not PREFIX_RE.match(prefix)):
-            raise ArtifactError(f"bad artifact reference {ref!r} (expected STAGE or "
-                                f"STAGE@FINGERPRINT)")
-        ms = [m for m in self.list_all() if m.stage == stage]
-        hits = [m for m in ms if m.fingerprint.startswith(prefix)] if sep else ms[-1:]
-        if not hits:
-            raise ArtifactNotFoundError(f"no artifact matches {ref} at "
-                                        f"{storage.redact(self.url)} ({len(ms)} {stage} "
-                                        f"version(s) there)")
-        if len(hits) > 1:
-            raise ArtifactError(f"artifact reference {ref} is ambiguous at "
-                                f"{storage.redact(self.url)}: {len(hits)} matches")
-        return hits[0]
-
-    def lineage(self, m: Manifest) -> list[tuple[str, str, Manifest | None]]:
-        """Ancestors (depth first, each once): (stage, fp, manifest or None)."""
-        return _lineage(m, self.lineage_manifest)
-
-    def verify(self, m: Manifest) -> list[str]:
-        """Read every object of a committed remote artifact back and check it against its
-        manifest (sizes from one listing, then sha256); one line per problem."""
-        problems = []
-        if fingerprint(m.stage, m.schema_version, m.config, m.inputs) != m.fingerprint:
-            problems.append(f"{m.ref}: manifest config/inputs give another fingerprint")
-        base = self.key(m.stage, m.fingerprint)
-        self.fs.invalidate_cache()
-        listed = {k[len(base) + 1:]: v for k, v in self.fs.find(base, detail=True).items()}
-        for rel in sorted(set(listed) - set(m.files) - {MANIFEST_NAME}):
-            problems.append(f"{m.ref}: extra object: {rel}")
-        todo = []
-        for rel, want in sorted(m.files.items()):
-            info = listed.get(rel)
-            if info is None:
-                problems.append(f"{m.ref}: missing object: {rel}")
-            elif int(info.get("size") or -1) != want["size"]:
-                problems.append(f"{m.ref}: size mismatch: {rel} is {info.get('size')} bytes, "
-                                f"manifest says {want['size']}")
-            else:
-                todo.append((rel, want))
-        lock = threading.Lock()
-
-        def one(item) -> None:
-            rel, want = item
-            if hashlib.sha256(self.fs.cat_file(f"{base}/{rel}")).hexdigest() != want["sha256"]:
-                with lock:
-                    problems.append(f"{m.ref}: digest mismatch: {rel}")
-
-        _run_all(one, todo)
-        return sorted(problems)
-
-
-def _lineage(m: Manifest, load: Callable[[str, str], Manifest | None]
-             ) -> list[tuple[str, str, Manifest | None]]:
-    out, seen = [], set()
-
-    def visit(x: Manifest) -> None:
-        for key, fp in sorted(x.input_refs().items()):
-            stage = key.split(".", 1)[0]
-            if (stage, fp) not in seen:
-                seen.add((stage, fp))
-                parent = load(stage, fp)
-                out.append((stage, fp, parent))
-                if parent is not None:
-                    visit(parent)
-
-    visit(m)
-    return out
-
-
-def _local_lineage(store: ArtifactStore, m: Manifest) -> list[tuple[str, str, Manifest | None]]:
-    return store.lineage(m)
 
 
 def newest_chain(store: ArtifactStore, order: Iterable[str]) -> list[Manifest]:
@@ -334,7 +157,7 @@ def push(store: ArtifactStore, dest: str, manifests: list[Manifest], *, force: b
         else:
             report.unchanged.append(m.ref)
     for m in manifests:
-        for stage, fp, parent in _local_lineage(store, m):
+        for stage, fp, parent in store.lineage(m):
             ref = f"{stage}@{fp}"
             if ref in pushed or parent is None or ref in report.lineage_only:
                 continue
@@ -369,7 +192,7 @@ def _push_one(store: ArtifactStore, remote: RemoteStore, m: Manifest, force: boo
     for rel, want in sorted(m.files.items()):
         info = listed.get(rel)
         if info is not None and int(info.get("size") or -1) == want["size"]:
-            ident = _identity(remote.url, info)
+            ident = identity(remote.url, info)
             if ident is not None and ledger.entries.get(rel) == [want["sha256"], want["size"],
                                                                  ident]:
                 report.skipped += 1
@@ -382,7 +205,7 @@ def _push_one(store: ArtifactStore, remote: RemoteStore, m: Manifest, force: boo
         key = f"{base}/{rel}"
         if info is not None and int(info.get("size") or -1) == want["size"]:
             if hashlib.sha256(fs.cat_file(key)).hexdigest() == want["sha256"]:
-                ledger.add(rel, want["sha256"], want["size"], _identity(remote.url, info))
+                ledger.add(rel, want["sha256"], want["size"], identity(remote.url, info))
                 with ledger.lock:
                     report.skipped += 1
                     report.checked += 1
@@ -400,7 +223,7 @@ def _push_one(store: ArtifactStore, remote: RemoteStore, m: Manifest, force: boo
             raise ArtifactError(f"{storage.redact(remote.url)}/{m.stage}/{m.fingerprint}/{rel}: "
                                 f"the stored object differs from what was sent (size "
                                 f"{got.get('size')}, ETag {etag})")
-        ledger.add(rel, want["sha256"], want["size"], _identity(remote.url, got))
+        ledger.add(rel, want["sha256"], want["size"], identity(remote.url, got))
         with ledger.lock:
             report.sent += 1
             report.bytes += want["size"]
@@ -409,7 +232,7 @@ def _push_one(store: ArtifactStore, remote: RemoteStore, m: Manifest, force: boo
             on_file(rel)
 
     try:
-        _run_all(one, todo)
+        run_all(one, todo)
     finally:
         if ledger.unsaved:
             ledger.save()
@@ -417,33 +240,6 @@ def _push_one(store: ArtifactStore, remote: RemoteStore, m: Manifest, force: boo
         fs.pipe_file(mkey, (local / MANIFEST_NAME).read_bytes())  # last: now it is complete
         return True
     return False
-
-
-def _run_all(fn: Callable[[Any], None], items: list[Any]) -> None:
-    """``fn(item)`` for every item on THREADS threads; the first error stops the rest and is
-    raised (items already running finish)."""
-    if not items:
-        return
-    stop = threading.Event()
-
-    def guarded(item: Any) -> None:
-        if not stop.is_set():
-            try:
-                fn(item)
-            except BaseException:
-                stop.set()
-                raise
-
-    with ThreadPoolExecutor(max_workers=min(THREADS, len(items))) as pool:
-        futures = [pool.submit(guarded, it) for it in items]
-        try:
-            for f in futures:
-                f.result()
-        except BaseException:
-            stop.set()
-            for f in futures:
-                f.cancel()
-            raise
 
 
 # ------------------------------------------------------------------------------------ pull
@@ -514,7 +310,7 @@ def _pull_one(store: ArtifactStore, remote: RemoteStore, m: Manifest, force: boo
                 report.sent += 1
                 report.bytes += want["size"]
 
-        _run_all(one, todo)
+        run_all(one, todo)
         for rel, want in sorted(m.files.items()):
             w.link_partial(want["sha256"], rel)
         w.commit_copy(m)
