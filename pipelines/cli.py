@@ -215,7 +215,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_ls(args: argparse.Namespace) -> int:
     if args.store:
-        from pipelines.artifacts.transfer import RemoteStore
+        from pipelines.artifacts.remote import RemoteStore
 
         remote = RemoteStore(args.store)
         manifests, where = remote.list_all(), storage.redact(args.store)
@@ -299,7 +299,7 @@ def cmd_select(args: argparse.Namespace) -> int:
 
 def cmd_verify(args: argparse.Namespace) -> int:
     if args.store:
-        from pipelines.artifacts.transfer import RemoteStore
+        from pipelines.artifacts.remote import RemoteStore
 
         remote = RemoteStore(args.store)
         manifests = [remote.resolve(args.ref)] if args.ref else remote.list_all()
