@@ -111,13 +111,17 @@ def spread_metrics(pred: np.ndarray, gt: np.ndarray, gt_valid: np.ndarray
 
     - ``mean_ade``: ADE of the samples' mean trajectory (is the distribution centred?);
     - ``sample_ade``: a sample's ADE, averaged over the K;
-    - ``spread``: mean distance of a sample from the samples' mean, over all steps.
+    - ``spread``: mean distance of a sample from the samples' mean, over the steps where
+      the ground truth is valid (those the ADEs average over).
+
+    Each is NaN where no ground-truth step is valid.
     """
     _check_shapes(pred, gt, gt_valid)
     mean = pred.mean(axis=1, keepdims=True)
     mean_ade = _masked_mean_over_steps(_errors(mean, gt), gt_valid)[:, 0]
     sample_ade = _masked_mean_over_steps(_errors(pred, gt), gt_valid).mean(axis=1)
-    spread = np.linalg.norm(pred - mean, axis=-1).mean(axis=(1, 2))
+    spread = _masked_mean_over_steps(np.linalg.norm(pred - mean, axis=-1),
+                                     gt_valid).mean(axis=1)
     return {"mean_ade": mean_ade, "sample_ade": sample_ade, "spread": spread}
 
 

@@ -15,6 +15,7 @@ from models.metrics import (
     displacement_metrics,
     heading_aligned_errors,
     speed_scale,
+    spread_metrics,
     summarise,
     womd_metrics,
 )
@@ -331,3 +332,20 @@ def test_constant_velocity_from_history_uses_current_step() -> None:
     gt, valid, hd = straight_gt(speed=12.0)
     w = womd_metrics(out[:, None], gt, valid, hd, np.array([12.0]))
     assert all(float(v[0]) == pytest.approx(0.0, abs=1e-12) for v in w.values())
+
+
+def test_spread_averages_over_the_valid_ground_truth_steps_only():
+    """Two samples that agree until step 40 and part by 4 m after it: over all 80 steps the
+    spread is 1 m; with the truth valid on the first 40 steps only it is 0 (the ADEs'
+    steps); a sample with no valid step is NaN."""
+    gt, valid, _ = straight_gt(2)
+    pred = replicate(gt, 2)
+    pred[:, 1, 40:, 1] += 4.0
+    np.testing.assert_allclose(spread_metrics(pred, gt, valid)["spread"], [1.0, 1.0])
+    valid[0, 40:] = False
+    valid[1, 30:] = False
+    valid[1, 60:] = True             # valid 0..29 and 60..79: 20 of 50 steps 2 m off the mean
+    np.testing.assert_allclose(spread_metrics(pred, gt, valid)["spread"], [0.0, 0.8])
+    valid[1] = False
+    spread = spread_metrics(pred, gt, valid)["spread"]
+    assert spread[0] == 0.0 and math.isnan(spread[1])
