@@ -17,6 +17,7 @@ import numpy as np
 from womd_curation.synthetic import fmath as fm
 from womd_curation.synthetic.geometry import normals
 from womd_curation.synthetic.map import LANE_BIKE, LANE_SURFACE, RoadMap
+from womd_curation.synthetic.noise import add_tracking_noise
 from womd_curation.synthetic.sdc import (
     MPH, FastRng, brake_gap, choose_maneuver, plan_sdc, random_route, vehicle, vehicle_dims,
 )
@@ -208,13 +209,6 @@ def pedestrians(rng: np.random.Generator, rmap: RoadMap, n: int, crossable: list
 # ---------------------------------------------------------------- assembly
 
 
-def _smooth_noise(rng: np.random.Generator, n: int, sigma: float, k: int = 5) -> np.ndarray:
-    """(n, 91) zero-mean noise of std ~sigma, correlated over ~k steps."""
-    w = rng.normal(0.0, sigma * np.sqrt(k), size=(n, NUM_STEPS + k - 1))
-    c = np.cumsum(np.pad(w, ((0, 0), (1, 0))), axis=1)
-    return (c[:, k:] - c[:, :-k]) / k
-
-
 def _validity(rng: np.random.Generator, n: int) -> np.ndarray:
     """WOMD-like presence of non-SDC tracks (n, 91): appear late, leave early, short dropouts."""
     valid = np.ones((n, NUM_STEPS), dtype=bool)
@@ -350,7 +344,7 @@ def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static
         dims[o + k] = (rng.uniform(0.4, 1.5), rng.uniform(0.4, 1.2), rng.uniform(0.5, 1.3))
         otype[o + k] = OTHER
 
-    # presence and noise (the SDC, index 0, is exact; designed agents stay fully visible)
+    # presence (designed agents stay fully visible) and tracking noise (`.noise`)
     bg = np.ones(n, dtype=bool)
     bg[: 1 + len(plan.designed)] = False
     valid[bg] &= _validity(rng, int(bg.sum()))
@@ -363,21 +357,7 @@ def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static
             valid[i, :] = False
             c = int(rng.integers(0, NUM_STEPS - 12))
             valid[i, c:c + 12] = True
-    is_ped = otype == PEDESTRIAN
-    noise = _smooth_noise(rng, 5 * (n - 1), 1.0).reshape(5, n - 1, NUM_STEPS)
-    pos_sigma = np.where(is_ped, 0.04, 0.025)[1:, None]
-    x[1:] += noise[0] * pos_sigma
-    y[1:] += noise[1] * pos_sigma
-    hd[1:] += noise[2] * np.where(is_ped, 0.08, 0.008)[1:, None]
-    sin_hd, cos_hd = fm.sincos(hd)
-    vx, vy = spd * cos_hd, spd * sin_hd
-    vel_sigma = np.where(spd[1:] > 0.2, 0.06, 0.01)
-    vx[1:] += noise[3] * vel_sigma
-    vy[1:] += noise[4] * vel_sigma
-    if maneuver == "static":  # a standing SDC: localisation jitter of millimetres
-        x[0] += _smooth_noise(rng, 1, 0.004)[0]
-        y[0] += _smooth_noise(rng, 1, 0.004)[0]
-        vx[0], vy[0] = rng.normal(0, 0.002, NUM_STEPS), rng.normal(0, 0.002, NUM_STEPS)
+    x, y, hd, vx, vy = add_tracking_noise(rng, x, y, hd, spd, otype, sdc=0)
     size = dims[:, :, None] + np.where(np.arange(n)[:, None, None] == 0, 0.0,
                                        0.015 * rng.standard_normal((n, 3, 1))
                                        + 0.01 * rng.standard_normal((n, 3, NUM_STEPS)))
