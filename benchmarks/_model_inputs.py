@@ -9,7 +9,8 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
-from features.schema import MAP_CHANNELS, sample_arrays
+from features.config import FUTURE_STEPS
+from features.schema import EVAL_ALL_M, EVAL_LANES, EVAL_ROAD_EDGES, MAP_CHANNELS, sample_arrays
 from latent.synthetic import smooth_trajectories, truncated_valid
 from models.inputs import SCENE_ARRAYS
 
@@ -110,6 +111,71 @@ def synthetic_arrays(n: int, seed: int = 0, num_agents: int = 16, num_polylines:
         "goal_route": future[:, route].copy(), "goal_route_valid": future_valid[:, route].copy(),
         "goal_endpoint": future[:, -1].copy(), "goal_endpoint_valid": future_valid[:, -1].copy(),
         "future": future, "future_heading": future_heading, "future_valid": future_valid,
+        **eval_arrays(ag, agents_valid, xy, heading, map_valid, (future, future_valid)),
+    }
+
+
+def _path_pieces(future: np.ndarray, valid: np.ndarray, k: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(n, M, k, 2) pieces of k points along the origin + future (consecutive pieces share a
+    point), their (n, M, k) headings and (n, M) validity (every point valid)."""
+    n = len(future)
+    xy = np.concatenate([np.zeros((n, 1, 2), future.dtype), future], 1)
+    ok = np.concatenate([np.ones((n, 1), bool), valid], 1)
+    starts = np.arange(0, xy.shape[1] - k + 1, k - 1)
+    idx = starts[:, None] + np.arange(k)
+    pieces, piece_ok = xy[:, idx], ok[:, idx].all(-1)
+    d = np.diff(pieces, axis=2)
+    d = np.concatenate([d, d[:, :, -1:]], 2)
+    return pieces, np.arctan2(d[..., 1], d[..., 0]), piece_ok
+
+
+def eval_arrays(agents: np.ndarray, agents_valid: np.ndarray, lane_xy: np.ndarray,
+                lane_heading: np.ndarray, lanes_valid: np.ndarray,
+                path: tuple[np.ndarray, np.ndarray], edge_offset_m: float = 4.0
+                ) -> dict[str, np.ndarray]:
+    """The evaluation-only ``eval_*`` arrays (features.schema) of synthetic samples, so that
+    scoring runs the safety metrics as on a schema-2 store: agents (n, A, 11) move at their
+    current velocity for the 80 future steps; the drivable centrelines are pieces of K points
+    along `path` (the ego's (n, 80, 2) future and (n, 80) valid mask), then the random
+    lanes (n, P, K, 2) with headings (n, P, K), and each has a road edge
+    `edge_offset_m` to its left and to its right (interleaved, so the valid pieces stay a
+    prefix); every piece is stored (eval_map_radius = EVAL_ALL_M). For timing: the lanes and
+    edges cross the path where the random lanes do, so the rates they give mean nothing."""
+    n, k = len(agents_valid), lane_xy.shape[2]
+    px, ph, pv = _path_pieces(*path, k)     # first: logged driving is on a lane
+    lane_xy = np.concatenate([px, lane_xy], 1)[:, :EVAL_LANES]
+    lane_heading = np.concatenate([ph, lane_heading], 1)[:, :EVAL_LANES]
+    lanes_valid = np.concatenate([pv, lanes_valid], 1)[:, :EVAL_LANES]
+    order = np.argsort(~lanes_valid, axis=1, kind="stable")   # the valid pieces a prefix
+    lane_xy = np.take_along_axis(lane_xy, order[..., None, None], 1)
+    lane_heading = np.take_along_axis(lane_heading, order[..., None], 1)
+    lanes_valid = np.take_along_axis(lanes_valid, order, 1)
+    p = lane_xy.shape[1]
+    t = 0.1 * np.arange(1, FUTURE_STEPS + 1)
+    fut = agents[:, :, None, 0:2] + agents[:, :, None, 2:4] * t[:, None]
+    fut_valid = np.repeat(agents_valid[:, :, None], FUTURE_STEPS, axis=2)
+    fut_heading = np.repeat(np.arctan2(agents[..., 5], agents[..., 4])[..., None],
+                            FUTURE_STEPS, axis=2)
+    lanes = np.zeros((n, EVAL_LANES, k, 2), np.float32)
+    lanes[:, :p] = lane_xy
+    lanes_v = np.zeros((n, EVAL_LANES), bool)
+    lanes_v[:, :p] = lanes_valid
+    normal = np.stack([-np.sin(lane_heading), np.cos(lane_heading)], -1)
+    sides = np.stack([lane_xy + edge_offset_m * normal, lane_xy - edge_offset_m * normal], 2)
+    e = min(2 * p, EVAL_ROAD_EDGES)
+    edges = np.zeros((n, EVAL_ROAD_EDGES, k, 2), np.float32)
+    edges[:, :e] = sides.reshape(n, 2 * p, k, 2)[:, :e]
+    edges_v = np.zeros((n, EVAL_ROAD_EDGES), bool)
+    edges_v[:, :e] = np.repeat(lanes_valid, 2, axis=1)[:, :e]
+    return {
+        "eval_agents_future": (fut * fut_valid[..., None]).astype(np.float32),
+        "eval_agents_future_heading": (fut_heading * fut_valid).astype(np.float32),
+        "eval_agents_future_valid": fut_valid,
+        "eval_ego_size": np.tile(np.float32([4.8, 2.0]), (n, 1)),
+        "eval_lanes": lanes * lanes_v[..., None, None], "eval_lanes_valid": lanes_v,
+        "eval_road_edges": edges * edges_v[..., None, None], "eval_road_edges_valid": edges_v,
+        "eval_map_radius": np.full((n, 2), EVAL_ALL_M, np.float32),
     }
 
 

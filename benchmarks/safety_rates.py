@@ -18,7 +18,6 @@ the logged path; --out writes them as JSON.
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -32,6 +31,8 @@ from models.evaluation import (EVAL_ARRAYS, SAFETY_ARRAYS, bc_predict,
                                ground_truth_predict)
 from models.planner import Planner
 from pipelines.config import load_config
+
+from _cli import parser
 
 COLUMNS = ("collision_rate", "collision_best", "offroad_rate", "offroad_best",
            "uncomfortable_rate", "uncomfortable_best", "offroad_unknown", "min_ade")
@@ -53,15 +54,17 @@ def newest(root: Path, want: dict[str, str], preset: str) -> Path:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--features", type=Path)
-    ap.add_argument("--models", type=Path)
-    ap.add_argument("--split", default="heldout")
-    ap.add_argument("--k", type=int, default=20)
-    ap.add_argument("--num-steps", type=int, default=100)
+    ap = parser(__doc__)
+    ap.add_argument("--features", type=Path,
+                    help="features artifact folder (default: the newest in demo_out/artifacts)")
+    ap.add_argument("--models", type=Path,
+                    help="folder of train artifacts (default: the same store's)")
+    ap.add_argument("--split", default="heldout", help="split scored")
+    ap.add_argument("--k", type=int, default=20, help="samples per scene K")
+    ap.add_argument("--num-steps", type=int, default=100, help="DDIM steps N")
     ap.add_argument("--samples", type=int, default=0, help="first N samples (0: all)")
-    ap.add_argument("--preset", default="demo")
-    ap.add_argument("--out", type=Path)
+    ap.add_argument("--preset", default="demo", help="train preset of the models taken")
+    ap.add_argument("--out", type=Path, help="also write the rows as JSON here")
     args = ap.parse_args()
     store = Path("demo_out/artifacts")
     features = args.features or max((store / "features").glob("[!.]*"),
@@ -84,7 +87,7 @@ def main() -> None:
         else:
             planner = Planner(model, codec, "ddim", cfg["eta"], cfg["clip_sample"])
             predict = diffusion_predict(planner, args.k, args.num_steps, cfg["seed"], "use",
-                                        cfg["init_noise_scale"], cfg["guidance_weight"])
+                                        cfg["init_noise_scale"], cfg["cfg_weight"])
         runs[f"{name} [{d.name}]"] = (predict, want["goal"], model.config.num_map_polylines,
                                       False)
     rows, near = {}, None
