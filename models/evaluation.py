@@ -17,8 +17,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from features.config import FeatureConfig
 from models.baselines import constant_velocity_from_history
-from models.guidance import GuidanceConfig
+from models.guidance import GuidanceConfig, goal_steps
 from models.inputs import SCENE_ARRAYS, scene_batch
 from models.metrics import displacement_metrics, spread_metrics, womd_metrics
 from models.networks import BCMLP
@@ -30,13 +31,15 @@ EVAL_ARRAYS = SCENE_ARRAYS + ("future", "future_valid", "future_heading")
 SAFETY_ARRAYS = tuple(n for n in EVAL_BATCH_ARRAYS if n not in EVAL_ARRAYS)
 """The evaluation-only arrays the safety columns need (sample schema >= 2)."""
 SAFETY_METRICS = ("collision_rate", "collision_best", "offroad_rate", "offroad_best",
+                  "collision_or_offroad_rate", "collision_or_offroad_best",
                   "uncomfortable_rate", "uncomfortable_best", "offroad_unknown",
                   "max_lon_accel", "max_decel", "max_lat_accel", "max_lon_jerk", "max_jerk",
                   "agent_near_path")
 """Per-sample safety columns (NaN without the evaluation-only arrays): the share of the K
-plans that collide / leave the road / exceed a comfort limit, whether the best-minADE plan
-does, the share of plan steps the map could not judge, the comfort peaks averaged over the
-K plans, and whether an agent comes within 10 m of the logged ego path (models.safety)."""
+plans that collide / leave the road / do either (a plan doing both counted once) / exceed a
+comfort limit, whether the best-minADE plan does, the share of plan steps the map could not
+judge, the comfort peaks averaged over the K plans, and whether an agent comes within 10 m
+of the logged ego path (models.safety)."""
 Predict = Callable[[dict[str, Tensor], Mapping[str, np.ndarray], int], np.ndarray]
 
 
@@ -57,19 +60,23 @@ def bc_predict(model: BCMLP, goal_mode: str = "use") -> Predict:
 def diffusion_predict(planner: Planner, k: int, num_steps: int | None, seed: int,
                       goal_mode: str = "use", noise_scale: float = 1.0,
                       cfg_weight: float = 0.0, guidance: GuidanceConfig | None = None,
-                      goal: str = "route") -> Predict:
+                      goal: str = "route", features: FeatureConfig | None = None) -> Predict:
     """Samples K futures; the noise of a batch is seeded with seed + its first row.
 
     guidance: cost guidance; its costs are bound to the batch's scenes with every stored map
-    polyline (the model may read fewer) and the `goal` kind's goal points.
+    polyline (the model may read fewer) and the `goal` kind's goal points, at the steps of
+    the store's features config `features` (needed for route guidance; goal "none": no
+    route cost).
     """
+    goal_indices = None if features is None else goal_steps(goal, features)
+
     def predict(batch: dict[str, Tensor], arrays: Mapping[str, np.ndarray],
                 start: int) -> np.ndarray:
         terms, schedule = [], None
         if guidance is not None:
             rows = slice(start, start + batch["ego_history"].shape[0])
             scene = scene_batch(arrays, rows, goal, 0, planner.device)
-            terms, schedule = guidance.terms(scene), guidance.schedule
+            terms, schedule = guidance.terms(scene, goal_indices), guidance.schedule
         out = planner.sample(batch, k=k, num_steps=num_steps, seed=seed + start,
                              goal_mode=goal_mode, noise_scale=noise_scale,
                              cfg_weight=cfg_weight, guidance=terms, guidance_schedule=schedule)
@@ -107,10 +114,9 @@ def safety_columns(pred: np.ndarray, arrays: Mapping[str, np.ndarray],
         pick = best_k[k][:, None]
         with np.errstate(invalid="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN comfort rows
-            cols = {f"{n}_rate": first[n].mean(1) for n in ("collision", "offroad",
-                                                             "uncomfortable")}
-            cols |= {f"{n}_best": np.take_along_axis(first[n], pick, 1)[:, 0]
-                     for n in ("collision", "offroad", "uncomfortable")}
+            plans = ("collision", "offroad", "collision_or_offroad", "uncomfortable")
+            cols = {f"{n}_rate": first[n].mean(1) for n in plans}
+            cols |= {f"{n}_best": np.take_along_axis(first[n], pick, 1)[:, 0] for n in plans}
             cols["offroad_unknown"] = first["offroad_unknown"].mean(1)
             cols |= {n: np.nanmean(first[n], 1) for n in ("max_lon_accel", "max_decel",
                                                           "max_lat_accel", "max_lon_jerk",

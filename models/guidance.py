@@ -11,17 +11,28 @@ only what a planner knows at the current step (the scene batch of `models.inputs
                 relu(r + margin - signed distance)^2 * dt  [m^2 s]
     offroad     the distance of each waypoint to the nearest drivable lane centreline segment
                 (lanes that are not bike lanes): sum of relu(d - half lane width)^2 * dt
-    route       the goal points (route: +1..+5 s, endpoint: +8 s; the planner's own goal
-                input): sum of relu(|x(t_g) - g| - tolerance)^2 over the valid goal points
+    route       the goal points (the planner's own goal input, the paper's **oracle**: the
+                logged future at the features config's goal offsets, route +1..+5 s or the
+                endpoint +8 s by default; :func:`goal_steps`): sum of
+                relu(|x(t_g) - g| - tolerance)^2 over the valid goal points; no route cost
+                for a model without a goal
     comfort     longitudinal / lateral acceleration and jerk by finite differences at 10 Hz
                 (the ego's last two positions prepended), beyond nuPlan's comfort
-                limits: sum of relu(excess)^2 * dt
+                limits (``models.geometry.ComfortLimits``, the safety metrics' own):
+                sum of relu(excess)^2 * dt
 
-Never the ground-truth futures: the store's `future*` arrays (and any evaluation-only agent
-futures) are not part of the scene batch the costs are built from.
+What each reads (scene batch <- store arrays, `models.inputs.scene_batch`): collision the
+agents' x, y, vx, vy, cos_yaw, sin_yaw, length, width and agents_valid (<- ``agents``,
+``agents_valid``: the current step); offroad the map's x, y, is_lane, type_code and
+map_valid (<- ``map``, ``map_valid``: the map, every stored polyline); comfort the ego's
+x, y, vx, vy and ego_history_valid (<- ``ego_history*``: up to the current step); route
+goal, goal_valid (<- ``goal_route*`` or ``goal_endpoint*``: the oracle goal, taken from
+the logged future, as the model's own goal input is). Never the store's ``future*`` nor the
+evaluation-only ``eval_*`` arrays (not in the scene batch; tested).
 
     config = GuidanceConfig(collision=1.0, offroad=1.0)
-    terms = config.terms(scene)              # [(cost, weight), ...] for Planner.sample
+    steps = goal_steps("route", feature_config)   # the store's goal offsets, as steps
+    terms = config.terms(scene, steps)       # [(cost, weight), ...] for Planner.sample
     plans = planner.sample(batch, k=20, guidance=terms, guidance_schedule=config.schedule)
 
 To keep the compute bounded, collision checks every 4th step (0.4 s) against the
@@ -39,11 +50,22 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
-DT = 0.1                       # seconds between future steps
-MAP_X, MAP_Y, MAP_IS_LANE, MAP_TYPE = 0, 1, 4, 11
-LANE_BIKE = 3                  # LaneType.BIKE_LANE: not drivable
-AGENT_X, AGENT_VX, AGENT_COS, AGENT_LEN = 0, 2, 4, 6
+from features.config import FUTURE_STEPS, FeatureConfig
+from features.extract import LANE_BIKE
+from features.schema import AGENT_CHANNELS, EGO_CHANNELS, MAP_CHANNELS
+from models.geometry import (DT, ComfortLimits, box_signed_distance, point_segment_distance,
+                             step_direction)
+
+_MAP_XY = [MAP_CHANNELS.index("x"), MAP_CHANNELS.index("y")]
+_MAP_IS_LANE, _MAP_TYPE = MAP_CHANNELS.index("is_lane"), MAP_CHANNELS.index("type_code")
+_AGENT_XY = [AGENT_CHANNELS.index("x"), AGENT_CHANNELS.index("y")]
+_AGENT_V = [AGENT_CHANNELS.index("vx"), AGENT_CHANNELS.index("vy")]
+_AGENT_YAW = [AGENT_CHANNELS.index("cos_yaw"), AGENT_CHANNELS.index("sin_yaw")]
+_AGENT_SIZE = [AGENT_CHANNELS.index("length"), AGENT_CHANNELS.index("width")]
+_EGO_XY = [EGO_CHANNELS.index("x"), EGO_CHANNELS.index("y")]
+_EGO_V = [EGO_CHANNELS.index("vx"), EGO_CHANNELS.index("vy")]
 _BIG = 1e6
+_SEG_EPS = 1e-12               # m^2 under the distances' square roots: finite gradients at 0
 
 
 class Cost(Protocol):
@@ -82,16 +104,6 @@ class GuidanceSchedule:
 
 
 @dataclass(frozen=True)
-class ComfortLimits:
-    """nuPlan's comfort thresholds (ego_is_comfortable): m/s^2 and m/s^3."""
-
-    max_lon_accel: float = 2.40
-    min_lon_accel: float = -4.05
-    max_abs_lat_accel: float = 4.89
-    max_abs_jerk: float = 8.37
-
-
-@dataclass(frozen=True)
 class GuidanceConfig:
     """Weights of the four costs and their geometry; `scale` multiplies every weight (the
     guidance weight w of the trade-off curve). A weight of 0 leaves that cost out. The
@@ -114,17 +126,27 @@ class GuidanceConfig:
     def scaled(self, scale: float) -> GuidanceConfig:
         return replace(self, scale=scale)
 
-    def terms(self, scene: Mapping[str, Tensor]) -> list[tuple[Cost, float]]:
-        """[(cost bound to `scene`, weight)] for the costs with a non-zero weight."""
+    def terms(self, scene: Mapping[str, Tensor], goal_indices: Sequence[int] | None = None
+              ) -> list[tuple[Cost, float]]:
+        """[(cost bound to `scene`, weight)] for the costs with a non-zero weight.
+
+        goal_indices: the future-step index of each of scene["goal"]'s points
+        (:func:`goal_steps` of the model's goal kind and the store's features config);
+        empty: the model has no goal, no route cost. Required for a non-zero route weight.
+        """
+        if self.route * self.scale != 0 and goal_indices is None:
+            raise ValueError("route guidance needs the goal points' future steps: "
+                             "terms(scene, goal_steps(goal, features config))")
         built = {
             "collision": lambda: CollisionCost(scene, self.ego_length_m, self.ego_width_m,
                                                self.collision_margin_m, self.max_agents),
             "offroad": lambda: OffroadCost(scene, self.half_lane_width_m),
-            "route": lambda: RouteCost(scene, self.route_tolerance_m),
+            "route": lambda: RouteCost(scene, goal_indices, self.route_tolerance_m),
             "comfort": lambda: ComfortCost(scene, self.comfort_limits),
         }
         return [(make(), getattr(self, name) * self.scale) for name, make in built.items()
-                if getattr(self, name) * self.scale != 0]
+                if getattr(self, name) * self.scale != 0
+                and (name != "route" or len(goal_indices))]
 
 
 def total_cost(terms: Terms, plans: Tensor) -> Tensor:
@@ -136,28 +158,6 @@ def total_cost(terms: Terms, plans: Tensor) -> Tensor:
 
 def _times(steps: int, like: Tensor) -> Tensor:
     return torch.arange(1, steps + 1, dtype=like.dtype, device=like.device) * DT
-
-
-def travel_direction(plans: Tensor, floor_m: float = 0.05) -> Tensor:
-    """Unit direction of travel (B, K, T, 2): the step from the previous waypoint (the first
-    from the current position, the origin) plus `floor_m` along the current heading (+x), so a
-    stopped plan keeps the current heading instead of an undefined one."""
-    prev = torch.cat([torch.zeros_like(plans[..., :1, :]), plans[..., :-1, :]], dim=-2)
-    step = plans - prev
-    step = step + torch.tensor([floor_m, 0.0], dtype=plans.dtype, device=plans.device)
-    return step / step.norm(dim=-1, keepdim=True)
-
-
-def box_signed_distance(points: Tensor, centre: Tensor, cos_sin: Tensor, half: Tensor) -> Tensor:
-    """Signed distance of points (..., 2) to oriented boxes (centre (..., 2), heading as
-    (cos, sin) (..., 2), half extents (..., 2)); negative inside. Broadcasts."""
-    d = points - centre
-    c, s = cos_sin[..., 0], cos_sin[..., 1]
-    local = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
-    q = local.abs() - half
-    outside = (q.clamp(min=0).square().sum(-1) + 1e-12).sqrt()
-    inside = q.max(dim=-1).values.clamp(max=0)
-    return outside + inside
 
 
 class CollisionCost:
@@ -175,12 +175,12 @@ class CollisionCost:
                  discs: int = 3, stride: int = 4) -> None:
         agents = scene["agents"]                                          # (B, A, 11)
         self.stride = stride
-        steps = _times(80, agents)[stride - 1::stride]                    # (T / stride,)
-        pos = agents[..., None, AGENT_X:AGENT_X + 2] \
-            + agents[..., None, AGENT_VX:AGENT_VX + 2] * steps[:, None]   # (B, A, T, 2)
+        steps = _times(FUTURE_STEPS, agents)[stride - 1::stride]          # (T / stride,)
+        pos = agents[..., _AGENT_XY][..., None, :] \
+            + agents[..., _AGENT_V][..., None, :] * steps[:, None]        # (B, A, T, 2)
         self.pos = pos.transpose(1, 2)                                    # (B, T, A, 2)
-        self.cos_sin = agents[..., AGENT_COS:AGENT_COS + 2]               # (B, A, 2)
-        self.half = agents[..., AGENT_LEN:AGENT_LEN + 2] / 2              # (B, A, 2)
+        self.cos_sin = agents[..., _AGENT_YAW]                            # (B, A, 2)
+        self.half = agents[..., _AGENT_SIZE] / 2                          # (B, A, 2)
         self.valid = scene["agents_valid"]                                # (B, A)
         self.max_agents = max_agents
         self.margin = margin_m
@@ -210,7 +210,7 @@ class CollisionCost:
         b, k = plans.shape[:2]
         if self.valid.shape[1] == 0:
             return plans.new_zeros((b, k))
-        direction = travel_direction(plans)[:, :, self.stride - 1::self.stride]
+        direction = step_direction(plans)[:, :, self.stride - 1::self.stride]
         plans = plans[:, :, self.stride - 1::self.stride]                 # (B, K, T', 2)
         with torch.no_grad():
             idx = self._nearest(plans)                                    # (B, M)
@@ -227,14 +227,6 @@ class CollisionCost:
                                 cos_sin[bi, mi], half[bi, mi])            # (H, D)
         per_hit = pen.square().sum(dim=-1) * (DT * self.stride)
         return plans.new_zeros(b * k).index_add(0, bi * k + ki, per_hit).reshape(b, k)
-
-
-def point_segment_distance(points: Tensor, a: Tensor, b: Tensor) -> Tensor:
-    """Distance of points (..., 2) to segments a-b (..., 2); broadcasts."""
-    ab = b - a
-    t = ((points - a) * ab).sum(-1) / ab.square().sum(-1).clamp(min=1e-9)
-    foot = a + t.clamp(0, 1)[..., None] * ab
-    return ((points - foot).square().sum(-1) + 1e-12).sqrt()
 
 
 class OffroadCost:
@@ -258,9 +250,9 @@ class OffroadCost:
                  stride: int = 8) -> None:
         m = scene["map"]                                                  # (B, P, Q, 17)
         b, p, q = m.shape[:3]
-        drivable = scene["map_valid"] & (m[..., 0, MAP_IS_LANE] > 0.5) \
-            & (m[..., 0, MAP_TYPE].round() != LANE_BIKE)                  # (B, P)
-        xy = m[..., MAP_X:MAP_Y + 1]
+        drivable = scene["map_valid"] & (m[..., 0, _MAP_IS_LANE] > 0.5) \
+            & (m[..., 0, _MAP_TYPE].round() != LANE_BIKE)                 # (B, P)
+        xy = m[..., _MAP_XY]
         # Segment j of polyline i joins points j and j + 1; the last point of a polyline
         # repeats itself (a zero-length segment), so each point n has segments n - 1 and n.
         nxt = torch.cat([xy[:, :, 1:], xy[:, :, -1:]], dim=2)
@@ -302,7 +294,7 @@ class OffroadCost:
             seg = line[..., None] * self.q + j                            # (B, K*T, 4)
         rows = torch.arange(b, device=plans.device)[:, None, None]
         a, e = self.a[rows, seg], self.b[rows, seg]                       # (B, K*T, 2C, 2)
-        d = point_segment_distance(flat[:, :, None], a, e).amin(dim=-1)
+        d = point_segment_distance(flat[:, :, None], a, e, _SEG_EPS).amin(dim=-1)
         d = torch.where(self.has_lane[:, None], d, torch.full_like(d, _BIG))
         return d.reshape(b, k, t)
 
@@ -313,24 +305,33 @@ class OffroadCost:
         return excess.square().sum(dim=-1) * (DT * self.stride)
 
 
-def goal_steps(num_goal_points: int) -> tuple[int, ...]:
-    """Future-step indices of the goal points: 5 route points at +1..+5 s, or the +8 s
-    endpoint (the store's default goal offsets)."""
-    if num_goal_points == 5:
-        return (9, 19, 29, 39, 49)
-    if num_goal_points == 1:
-        return (79,)
-    raise ValueError(f"no goal times for {num_goal_points} goal points")
+def goal_steps(goal: str, features: FeatureConfig) -> tuple[int, ...]:
+    """Future-step indices (0 = +0.1 s) of the goal points of a goal kind, from the features
+    config the store was built with: "route" its ``goal_route_offsets_s``, "endpoint" its
+    ``goal_endpoint_s``, "none" no point (no route cost)."""
+    if goal == "route":
+        return tuple(s - 1 for s in features.goal_route_steps)
+    if goal == "endpoint":
+        return (features.goal_endpoint_step - 1,)
+    if goal == "none":
+        return ()
+    raise ValueError(f"goal: must be route, endpoint or none, got {goal!r}")
 
 
 class RouteCost:
-    """Adherence to the planner's goal input: sum over valid goal points of
-    relu(|x(t_g) - g| - tolerance)^2."""
+    """Adherence to the planner's goal input (the oracle goal: the logged future at the goal
+    offsets): sum over valid goal points of relu(|x(t_g) - g| - tolerance)^2, where t_g is
+    goal point g's future step (`steps`, one per point of scene["goal"])."""
 
-    def __init__(self, scene: Mapping[str, Tensor], tolerance_m: float = 0.5) -> None:
+    def __init__(self, scene: Mapping[str, Tensor], steps: Sequence[int],
+                 tolerance_m: float = 0.5) -> None:
         self.goal = scene["goal"]                                         # (B, G, 2)
         self.valid = scene["goal_valid"]                                  # (B, G)
-        self.steps = list(goal_steps(self.goal.shape[1]))
+        self.steps = [int(s) for s in steps]
+        if len(self.steps) != self.goal.shape[1] or not all(0 <= s < FUTURE_STEPS
+                                                            for s in self.steps):
+            raise ValueError(f"route cost: {len(self.steps)} goal steps {self.steps} for "
+                             f"{self.goal.shape[1]} goal points (each in 0..{FUTURE_STEPS - 1})")
         self.tolerance = tolerance_m
 
     def __call__(self, plans: Tensor) -> Tensor:
@@ -346,15 +347,15 @@ def kinematics(plans: Tensor, history: Tensor, history_valid: Tensor
     one step before the current one (history (B, 11, 6); where that step is invalid, the
     current velocity extrapolated back) and the current position (the origin), so the first
     acceleration is from the current state to the plan. Directions of travel as
-    :func:`travel_direction`."""
-    v0 = history[:, -1, 4:6]                                              # (B, 2)
-    prev = torch.where(history_valid[:, -2:-1], history[:, -2, 0:2], -v0 * DT)
+    :func:`models.geometry.step_direction`."""
+    v0 = history[:, -1, _EGO_V]                                           # (B, 2)
+    prev = torch.where(history_valid[:, -2:-1], history[:, -2, _EGO_XY], -v0 * DT)
     start = torch.stack([prev, torch.zeros_like(v0)], dim=1)              # (B, 2, 2)
     path = torch.cat([start[:, None].expand(-1, plans.shape[1], -1, -1), plans], dim=2)
     vel = path.diff(dim=2) / DT                                           # (B, K, T+1, 2)
     acc = vel.diff(dim=2) / DT                                            # (B, K, T, 2)
     jerk = acc.diff(dim=2) / DT                                           # (B, K, T-1, 2)
-    u = travel_direction(plans)
+    u = step_direction(plans)
     lon = (acc * u).sum(-1)
     lat = acc[..., 1] * u[..., 0] - acc[..., 0] * u[..., 1]
     return lon, lat, (jerk.square().sum(-1) + 1e-12).sqrt()

@@ -19,22 +19,29 @@ input. Entry point: :func:`safety_metrics` on :func:`eval_batch`'s tensors.
   3.7 m lane, the US 12 ft standard; the synthetic lanes are 3.3-3.9 m wide; WOMD stores no
   lane widths) from every drivable lane centreline (lanes that are not bike lanes), or a
   plan step (the segment from the previous position, the first from the current one) that
-  crosses a road edge while not on a centreline (both ends farther than
-  ``edge_lane_tolerance_m``, 0.5 m, from every drivable centreline: in the synthetic maps
-  right-turn lanes cut the curb corners). A position is only judged where the stored map
-  covers it: inside the convex hull of the stored lane and edge points (a plan past the end
-  of the mapped area is not off-road, it is unknown) and nearer to the ego than
-  ``eval_map_radius`` minus the half width (edges: both segment ends nearer than the edge
-  radius); ``offroad_unknown`` is the share of steps that could not be judged.
-- **Comfort** (nuPlan's ``ego_is_comfortable`` thresholds): along the ego's logged history
-  (11 steps) followed by the plan, Savitzky-Golay derivatives (window ``savgol_window`` = 9
-  steps = 0.8 s, cubic) give velocity and acceleration; longitudinal / lateral acceleration
-  are its components along / across the travel direction, longitudinal jerk the derivative
-  of the longitudinal acceleration (quadratic fit), jerk magnitude the third derivative's
-  norm. Limits: longitudinal acceleration in [-4.05, 2.40] m/s^2, |lateral| <= 4.89 m/s^2,
-  |longitudinal jerk| <= 4.13 m/s^3, |jerk| <= 8.37 m/s^3, checked at the plan's steps. A
-  plan that does not continue the history (e.g. starts at rest while the ego moves) is
-  uncomfortable, as it would be to drive.
+  crosses a road edge, unless **both** its ends are within ``edge_lane_tolerance_m`` (0.5 m)
+  of a drivable centreline. Both, not either: lanes may cut curb corners in turns (the
+  synthetic right-turn lanes do), so a step that follows a lane across an edge is on the
+  road; a step that starts on a lane and ends off it across an edge is the departure the
+  metric is for (cutting a corner more than the lane does, leaving across a curb or median
+  beside the lane), and excusing it would miss exactly the departures where an edge runs
+  near a centreline. The first step's start, the current position, is measured too (not
+  assumed on a lane). A position is only judged where the stored map covers it: inside the
+  convex hull of the stored lane and edge points (a plan past the end of the mapped area is
+  not off-road, it is unknown) and nearer to the ego than ``eval_map_radius`` minus the half
+  width (edges: both segment ends nearer than the edge radius); ``offroad_unknown`` is the
+  share of steps that could not be judged.
+- **Collision or off-road**: a plan that collides, leaves the road or both, counted once.
+- **Comfort** (nuPlan's ``ego_is_comfortable`` thresholds,
+  ``models.geometry.ComfortLimits``): along the ego's logged history (11 steps) followed by
+  the plan, Savitzky-Golay derivatives (window ``savgol_window`` = 9 steps = 0.8 s, cubic)
+  give velocity and acceleration; longitudinal / lateral acceleration are its components
+  along / across the travel direction, longitudinal jerk the derivative of the longitudinal
+  acceleration (quadratic fit), jerk magnitude the third derivative's norm. Limits:
+  longitudinal acceleration in [-4.05, 2.40] m/s^2, |lateral| <= 4.89 m/s^2, |longitudinal
+  jerk| <= 4.13 m/s^3, |jerk| <= 8.37 m/s^3, checked at the plan's steps. A plan that does
+  not continue the history (e.g. starts at rest while the ego moves) is uncomfortable, as it
+  would be to drive.
 
 ``plan_valid`` (B, K, T) restricts every metric to the steps where it is true (used for the
 ground truth as a plan, whose invalid steps are filled): collisions and off-road are checked
@@ -45,14 +52,17 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 import torch
 from torch import Tensor
 
-DT = 0.1
-HISTORY = 11
+from features.config import HISTORY_STEPS as HISTORY
+from features.schema import AGENT_LENGTH, AGENT_WIDTH, EGO_CHANNELS
+from models.geometry import (DT, ComfortLimits, boxes_overlap, inside_convex, motion_direction,
+                             plan_heading, polyline_distance, previous_positions,
+                             savgol_derivative, step_crossings)
+
 NEAR_PATH_M = 10.0
 
 EVAL_BATCH_ARRAYS = ("ego_history", "ego_history_valid", "agents", "agents_valid",
@@ -62,7 +72,8 @@ EVAL_BATCH_ARRAYS = ("ego_history", "ego_history_valid", "agents", "agents_valid
                      "eval_map_radius")
 """Store arrays :func:`eval_batch` reads."""
 
-_AGENT_LENGTH, _AGENT_WIDTH = 6, 7  # features.schema.AGENT_CHANNELS
+_EGO_XY = [EGO_CHANNELS.index("x"), EGO_CHANNELS.index("y")]
+_EGO_V = [EGO_CHANNELS.index("vx"), EGO_CHANNELS.index("vy")]
 
 
 @dataclass(frozen=True)
@@ -71,23 +82,18 @@ class SafetyConfig:
 
     Attributes:
         lane_half_width_m: off-road beyond this distance from every drivable centreline.
-        edge_lane_tolerance_m: a road-edge crossing does not count while the step stays
-            this close to a drivable centreline (a map where a lane cuts a curb corner).
+        edge_lane_tolerance_m: a road-edge crossing does not count when both ends of the
+            step are this close to a drivable centreline (a lane that cuts a curb corner).
         min_motion_m: a step moving less than this (0.05 m = 0.5 m/s) keeps the previous
             heading (the current heading, 0, before the first real motion).
-        max_lon_accel, min_lon_accel, max_abs_lat_accel: m/s^2 (nuPlan).
-        max_abs_lon_jerk, max_abs_jerk: m/s^3 (nuPlan).
+        comfort: nuPlan's comfort limits (the ones the guidance's comfort cost uses).
         savgol_window: odd number of 10 Hz steps of the derivative filter.
     """
 
     lane_half_width_m: float = 1.85
     edge_lane_tolerance_m: float = 0.5
     min_motion_m: float = 0.05
-    max_lon_accel: float = 2.40
-    min_lon_accel: float = -4.05
-    max_abs_lat_accel: float = 4.89
-    max_abs_lon_jerk: float = 4.13
-    max_abs_jerk: float = 8.37
+    comfort: ComfortLimits = ComfortLimits()
     savgol_window: int = 9
 
     def __post_init__(self) -> None:
@@ -137,71 +143,7 @@ def map_hulls(arrays: Mapping[str, np.ndarray], rows: slice | np.ndarray) -> np.
                      for x in hulls]) if hulls else np.zeros((0, 1, 2))
 
 
-def inside_hull(points: Tensor, hull: Tensor) -> Tensor:
-    """(B, K, T) bool: points (B, K, T, 2) inside or on their scene's hull (B, H, 2)."""
-    a, b = hull, torch.roll(hull, -1, dims=1)                         # (B, H, 2)
-    e = (b - a)[:, None, None]                                        # (B, 1, 1, H, 2)
-    rel = points[..., None, :] - a[:, None, None]                     # (B, K, T, H, 2)
-    area = (torch.linalg.vector_norm(e, dim=-1) > 0).any(-1)          # a real polygon
-    return ((_cross(e, rel) >= 0) | (torch.linalg.vector_norm(e, dim=-1) == 0)).all(-1) & area
-
-
-# ---------------------------------------------------------------- heading and boxes
-
-
-def _direction(vel: Tensor, min_motion_m: float) -> tuple[Tensor, Tensor]:
-    """Unit travel direction (hx, hy), each (..., S), of velocities vel (2, ..., S) (m/s):
-    the velocity's direction, held while slower than min_motion_m per step, (1, 0) (the
-    current heading in the ego frame) before any motion."""
-    speed = torch.linalg.vector_norm(vel, dim=0)
-    moving = speed * DT >= min_motion_m
-    t = torch.arange(speed.shape[-1], device=vel.device).expand_as(speed)
-    last = torch.where(moving, t, torch.full_like(t, -1)).cummax(dim=-1).values
-    idx = last.clamp(min=0)
-    hx = torch.gather(vel[0] / speed.clamp(min=1e-9), -1, idx)
-    hy = torch.gather(vel[1] / speed.clamp(min=1e-9), -1, idx)
-    still = last < 0
-    return (torch.where(still, torch.ones_like(hx), hx),
-            torch.where(still, torch.zeros_like(hy), hy))
-
-
-def plan_heading(plans: Tensor, min_motion_m: float = 0.05, history: Tensor | None = None,
-                 window: int = 9) -> Tensor:
-    """Heading of the direction of travel (B, K, T) of plans (B, K, T, 2): the direction of
-    the Savitzky-Golay velocity (`window` steps, cubic) along `history` (B, H, 2) followed by
-    the plan (without history: the origin, the current position, then the plan), so that
-    10 Hz jitter of a plan does not spin its box; a step slower than `min_motion_m` per
-    0.1 s keeps the last heading of a real motion (0 before any)."""
-    if history is None:
-        history = torch.zeros(plans.shape[0], 1, 2, dtype=plans.dtype, device=plans.device)
-    series = torch.cat([history[:, None].expand(-1, plans.shape[1], -1, -1), plans], dim=-2)
-    vel = savgol_derivative(series.movedim(-1, 0), window, 3, 1)
-    hx, hy = _direction(vel, min_motion_m)
-    return torch.atan2(hy, hx)[..., history.shape[1]:]
-
-
-def boxes_overlap(c1: Tensor, h1: Tensor, size1: Tensor, c2: Tensor, h2: Tensor,
-                  size2: Tensor) -> Tensor:
-    """Whether oriented boxes overlap with positive area (separating-axis test).
-
-    c (..., 2) centres, h (...) headings, size (..., 2) = (length, width); broadcastable.
-    Touching boxes do not overlap.
-    """
-    u1 = torch.stack([torch.cos(h1), torch.sin(h1)], dim=-1)
-    u2 = torch.stack([torch.cos(h2), torch.sin(h2)], dim=-1)
-    n1 = torch.stack([-u1[..., 1], u1[..., 0]], dim=-1)
-    n2 = torch.stack([-u2[..., 1], u2[..., 0]], dim=-1)
-    half1, half2 = 0.5 * size1, 0.5 * size2
-    d = c2 - c1
-    apart = torch.zeros(torch.broadcast_shapes(d.shape[:-1], h1.shape, h2.shape),
-                        dtype=torch.bool, device=d.device)
-    for axis in (u1, n1, u2, n2):
-        r1 = (half1[..., 0] * (u1 * axis).sum(-1).abs()
-              + half1[..., 1] * (n1 * axis).sum(-1).abs())
-        r2 = (half2[..., 0] * (u2 * axis).sum(-1).abs()
-              + half2[..., 1] * (n2 * axis).sum(-1).abs())
-        apart = apart | ((d * axis).sum(-1).abs() >= r1 + r2)
-    return ~apart
+# ---------------------------------------------------------------- collision
 
 
 def collisions(plans: Tensor, heading: Tensor, batch: Mapping[str, Tensor],
@@ -212,7 +154,7 @@ def collisions(plans: Tensor, heading: Tensor, batch: Mapping[str, Tensor],
     diagonals can overlap; the separating-axis test runs on those alone."""
     fut = batch["eval_agents_future"][:, None]                 # (B, 1, A, T, 2)
     fv = batch["eval_agents_future_valid"][:, None]            # (B, 1, A, T)
-    size_a = batch["agents"][..., [_AGENT_LENGTH, _AGENT_WIDTH]]   # (B, A, 2)
+    size_a = batch["agents"][..., [AGENT_LENGTH, AGENT_WIDTH]]     # (B, A, 2)
     size_e = batch["eval_ego_size"]                             # (B, 2)
     reach = 0.5 * (torch.linalg.vector_norm(size_a, dim=-1)[:, None, :, None]
                    + torch.linalg.vector_norm(size_e, dim=-1)[:, None, None, None])
@@ -230,126 +172,36 @@ def collisions(plans: Tensor, heading: Tensor, batch: Mapping[str, Tensor],
 
 # ---------------------------------------------------------------- off-road
 
-def _point_segment(p: Tensor, a: Tensor, b: Tensor) -> Tensor:
-    """Distance from points p to segments a-b (..., 2)."""
-    d = b - a
-    t = (((p - a) * d).sum(-1) / (d * d).sum(-1).clamp(min=1e-12)).clamp(0.0, 1.0)
-    return torch.linalg.vector_norm(p - a - t[..., None] * d, dim=-1)
-
-
-def _piece_circles(polylines: Tensor) -> tuple[Tensor, Tensor]:
-    """Bounding circles (centre (B, L, 2), radius (B, L)) of polylines (B, L, P, 2)."""
-    centre = 0.5 * (polylines.amin(dim=2) + polylines.amax(dim=2))
-    radius = torch.linalg.vector_norm(polylines - centre[:, :, None], dim=-1).amax(dim=-1)
-    return centre, radius
-
-
-def lane_distance(points: Tensor, polylines: Tensor, valid: Tensor, within: float) -> Tensor:
-    """Distance (B, K, T) from points (B, K, T, 2) to the nearest valid polyline
-    (B, L, P, 2) with valid (B, L), exact where it is <= `within`; elsewhere a value above
-    `within` (inf where no polyline is that near).
-
-    Only the polylines whose bounding circle comes within `within` of a point are measured
-    to it (segment by segment); the others are farther than `within`."""
-    centre, radius = _piece_circles(polylines)
-    flat = points.flatten(1, 2)                                                # (B, Q, 2)
-    near = torch.cdist(flat, centre) <= (radius + within)[:, None, :]           # (B, Q, L)
-    b, q, piece = (near & valid[:, None, :]).nonzero(as_tuple=True)
-    out = torch.full(flat.shape[:2], torch.inf, dtype=points.dtype, device=points.device)
-    if b.numel():
-        line = polylines[b, piece]                                             # (n, P, 2)
-        d = _point_segment(flat[b, q][:, None], line[:, :-1], line[:, 1:]).amin(-1)
-        out = out.flatten().scatter_reduce(0, b * flat.shape[1] + q, d, reduce="amin")
-    return out.view(points.shape[:-1])
-
-
-def _cross(u: Tensor, v: Tensor) -> Tensor:
-    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-
-
-def segments_cross(p: Tensor, q: Tensor, a: Tensor, b: Tensor) -> Tensor:
-    """Whether segments p-q and a-b (..., 2) intersect (touching counts; a zero-length p-q
-    never does)."""
-    e, r = b - a, q - p
-    d1, d2 = _cross(e, p - a), _cross(e, q - a)
-    d3, d4 = _cross(r, a - p), _cross(r, b - p)
-    return (d1 * d2 <= 0) & (d3 * d4 <= 0) & ((r * r).sum(-1) > 0)
-
-
-def _edge_crossings(plans: Tensor, edges: Tensor, valid: Tensor) -> Tensor:
-    """(B, K, T) bool: the plan's step t (from the previous position) crosses a valid edge
-    segment. Only the edges whose bounding circle comes within half a step of the step's
-    midpoint can meet it; the exact test runs on those."""
-    prev = torch.cat([torch.zeros_like(plans[..., :1, :]), plans[..., :-1, :]], dim=-2)
-    p0, p1 = prev.flatten(1, 2), plans.flatten(1, 2)                         # (B, Q, 2)
-    centre, radius = _piece_circles(edges)
-    half = 0.5 * torch.linalg.vector_norm(p1 - p0, dim=-1)                   # (B, Q)
-    near = torch.cdist(0.5 * (p0 + p1), centre) <= radius[:, None, :] + half[..., None]
-    b, q, piece = (near & valid[:, None, :]).nonzero(as_tuple=True)
-    out = torch.zeros(p0.shape[:2], dtype=torch.bool, device=plans.device)
-    if b.numel():
-        line = edges[b, piece]                                               # (n, P, 2)
-        hit = segments_cross(p0[b, q][:, None], p1[b, q][:, None], line[:, :-1],
-                             line[:, 1:]).any(-1)
-        out[b[hit], q[hit]] = True
-    return out.view(plans.shape[:-1])
-
-
 def offroad(plans: Tensor, batch: Mapping[str, Tensor], plan_valid: Tensor,
             config: SafetyConfig) -> tuple[Tensor, Tensor]:
     """((B, K, T) bool off-road, (B, K, T) bool judged) for plans (B, K, T, 2)."""
     half_width = config.lane_half_width_m
     radius = batch["eval_map_radius"]                                       # (B, 2)
+    lanes, lanes_valid = batch["eval_lanes"], batch["eval_lanes_valid"]
     r_plan = torch.linalg.vector_norm(plans, dim=-1)
-    on_map = inside_hull(plans, batch["map_hull"])
+    on_map = inside_convex(plans, batch["map_hull"])
     judged = on_map & (r_plan + half_width < radius[:, 0, None, None]) & plan_valid
-    dist = lane_distance(plans, batch["eval_lanes"], batch["eval_lanes_valid"], half_width)
-    prev_r = torch.cat([torch.zeros_like(r_plan[..., :1]), r_plan[..., :-1]], dim=-1)
-    prev_d = torch.cat([torch.zeros_like(dist[..., :1]), dist[..., :-1]], dim=-1)
+    dist = polyline_distance(plans, lanes, lanes_valid, half_width)          # (B, K, T)
+    # the step ends before each position: the previous one, the current position first
+    prev_r = torch.linalg.vector_norm(previous_positions(plans), dim=-1)
+    here = polyline_distance(plans.new_zeros(plans.shape[0], 1, 1, 2), lanes, lanes_valid,
+                             half_width).expand(-1, plans.shape[1], -1)     # (B, K, 1)
+    prev_d = torch.cat([here, dist[..., :-1]], dim=-1)
     edge_judged = judged & (torch.maximum(r_plan, prev_r) < radius[:, 1, None, None])
-    crossing = _edge_crossings(plans, batch["eval_road_edges"], batch["eval_road_edges_valid"])
-    on_centre = torch.maximum(dist, prev_d) <= config.edge_lane_tolerance_m
-    off = judged & (dist > half_width) | edge_judged & crossing & ~on_centre
+    crossing = step_crossings(plans, batch["eval_road_edges"], batch["eval_road_edges_valid"])
+    on_lane = torch.maximum(dist, prev_d) <= config.edge_lane_tolerance_m  # both ends
+    off = judged & (dist > half_width) | edge_judged & crossing & ~on_lane
     return off, judged
 
 
 # ---------------------------------------------------------------- comfort
 
 
-@lru_cache(maxsize=16)
-def _savgol_rows(window: int, order: int, deriv: int) -> np.ndarray:
-    """(W, W): row r = the weights giving the `deriv`-th derivative (per step^deriv) of the
-    degree-`order` least-squares polynomial through W samples, evaluated at sample r."""
-    x = np.arange(window, dtype=np.float64)
-    vander = np.vander(x - (window - 1) / 2, order + 1, increasing=True)      # (W, order+1)
-    fit = np.linalg.pinv(vander)                                              # coefficients
-    powers = np.arange(order + 1)
-    factor = np.array([np.prod(np.arange(p - deriv + 1, p + 1)) if p >= deriv else 0.0
-                       for p in powers])
-    shift = np.clip(powers - deriv, 0, None)
-    at = (x - (window - 1) / 2)[:, None] ** shift[None, :] * factor[None, :]  # (W, order+1)
-    return at @ fit
-
-
-def savgol_derivative(y: Tensor, window: int, order: int, deriv: int, dt: float = DT
-                      ) -> Tensor:
-    """Savitzky-Golay derivative along the last axis of y (..., T) (T >= window): each point
-    from the window centred on it, the first / last window near the ends."""
-    t_len = y.shape[-1]
-    h = window // 2
-    coef = torch.as_tensor(_savgol_rows(window, order, deriv), dtype=y.dtype, device=y.device)
-    windows = y.unfold(-1, window, 1)                                 # (..., T-W+1, W)
-    i = torch.arange(t_len, device=y.device)
-    start = (i - h).clamp(0, t_len - window)
-    rows = coef[i - start]                                            # (T, W)
-    return (windows[..., start, :] * rows).sum(-1) / dt ** deriv
-
-
 def ego_history_xy(batch: Mapping[str, Tensor]) -> Tensor:
     """(B, 11, 2) the ego's logged positions, steps current-10 .. current (invalid steps:
     the current velocity held backwards)."""
-    hist = batch["ego_history"][..., :2]                              # (B, 11, 2)
-    v0 = batch["ego_history"][:, -1, 4:6]                             # (B, 2)
+    hist = batch["ego_history"][..., _EGO_XY]                         # (B, 11, 2)
+    v0 = batch["ego_history"][:, -1, _EGO_V]                          # (B, 2)
     back = torch.arange(-HISTORY + 1, 1, device=hist.device, dtype=hist.dtype) * DT
     cv = back[None, :, None] * v0[:, None, :]
     return torch.where(batch["ego_history_valid"][..., None], hist, cv)
@@ -372,7 +224,7 @@ def comfort(plans: Tensor, batch: Mapping[str, Tensor], plan_valid: Tensor,
     vel = savgol_derivative(xy, w, 3, 1)
     acc = savgol_derivative(xy, w, 3, 2)
     jerk = savgol_derivative(xy, w, 3, 3)
-    hx, hy = _direction(vel, config.min_motion_m)  # the travel direction
+    hx, hy = motion_direction(vel, config.min_motion_m)  # the travel direction
     s_len = series.shape[-2]
     lon = acc[0] * hx + acc[1] * hy
     lat = acc[1] * hx - acc[0] * hy
@@ -392,11 +244,12 @@ def comfort(plans: Tensor, batch: Mapping[str, Tensor], plan_valid: Tensor,
 
     out = {"max_lon_accel": peak(lon), "max_decel": peak(-lon), "max_lat_accel": peak(lat.abs()),
            "max_lon_jerk": peak(lon_jerk.abs()), "max_jerk": peak(jerk_mag)}
-    bad = ((out["max_lon_accel"] > config.max_lon_accel)
-           | (out["max_decel"] > -config.min_lon_accel)
-           | (out["max_lat_accel"] > config.max_abs_lat_accel)
-           | (out["max_lon_jerk"] > config.max_abs_lon_jerk)
-           | (out["max_jerk"] > config.max_abs_jerk))
+    lim = config.comfort
+    bad = ((out["max_lon_accel"] > lim.max_lon_accel)
+           | (out["max_decel"] > -lim.min_lon_accel)
+           | (out["max_lat_accel"] > lim.max_abs_lat_accel)
+           | (out["max_lon_jerk"] > lim.max_abs_lon_jerk)
+           | (out["max_jerk"] > lim.max_abs_jerk))
     out["uncomfortable"] = bad  # NaN comparisons are False
     return out
 
@@ -419,9 +272,10 @@ def safety_metrics(plans: Tensor | np.ndarray, batch: Mapping[str, Tensor],
 
     Returns (torch, on batch's device), per plan (B, K):
         ``collision`` bool, ``collision_step`` int64 (first colliding step, -1 none),
-        ``offroad`` bool, ``offroad_unknown`` float (share of the counted steps the map did
-        not cover), ``max_lon_accel``, ``max_decel``, ``max_lat_accel`` (m/s^2),
-        ``max_lon_jerk``, ``max_jerk`` (m/s^3), ``uncomfortable`` bool.
+        ``offroad`` bool, ``collision_or_offroad`` bool (either or both), ``offroad_unknown``
+        float (share of the counted steps the map did not cover), ``max_lon_accel``,
+        ``max_decel``, ``max_lat_accel`` (m/s^2), ``max_lon_jerk``, ``max_jerk`` (m/s^3),
+        ``uncomfortable`` bool.
     """
     device = batch["eval_ego_size"].device
     plans = torch.as_tensor(plans).to(device=device, dtype=torch.float64)
@@ -439,7 +293,7 @@ def safety_metrics(plans: Tensor | np.ndarray, batch: Mapping[str, Tensor],
     off, judged = offroad(plans, batch, valid, config)
     counted = valid.sum(-1).clamp(min=1)
     out = {"collision": hit.any(-1), "collision_step": torch.where(first < shape[-1], first, -1),
-           "offroad": off.any(-1),
+           "offroad": off.any(-1), "collision_or_offroad": hit.any(-1) | off.any(-1),
            "offroad_unknown": (valid & ~judged).sum(-1).double() / counted}
     out.update(comfort(plans, batch, valid, config))
     return out

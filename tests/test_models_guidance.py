@@ -1,8 +1,10 @@
 """Cost guidance (models/guidance.py, Planner.sample(guidance=...)): each cost's value and
 gradient on hand-made scenes (a plan through a parked car, a plan off the lane, a plan off its
-route, a plan accelerating too hard), that guidance lowers a known cost on a toy model, that
-weight 0 gives exactly the unguided samples, that guided sampling is seeded, and that the
-costs never read the ground-truth future.
+route, a plan accelerating too hard), that the route cost takes its goal steps from the
+store's features config (and a model without a goal gets none), that guidance lowers a known
+cost on a toy model, that weight 0 gives exactly the unguided samples, that guided sampling is
+seeded, and that guided plans never read the ground-truth future nor the evaluation-only
+arrays.
 
 CPU only, tiny models, float64 where values are compared."""
 
@@ -17,14 +19,16 @@ import torch
 from latent.fit import fit_codec_arrays
 from latent.synthetic import smooth_trajectories
 from latent.torch_codec import TorchTrajectoryCodec
+from features.config import FeatureConfig
+from features.schema import sample_arrays
 from models.evaluation import diffusion_predict
 from models.guidance import (DT, CollisionCost, ComfortCost, GuidanceConfig, GuidanceSchedule,
-                             OffroadCost, RouteCost, kinematics, total_cost)
+                             OffroadCost, RouteCost, goal_steps, kinematics, total_cost)
 from models.inputs import input_statistics, scene_batch
 from models.networks import LatentDiffusion
 from models.planner import Planner
 
-from _models import SHAPES, TINY, store_arrays
+from _models import A, K, SHAPES, TINY, store_arrays
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 F64 = torch.float64
@@ -139,13 +143,56 @@ def test_offroad_value_and_gradient_off_the_lane():
 
 def test_route_value_and_gradient():
     goal = torch.stack([8.0 * T[[9, 19, 29, 39, 49]], torch.zeros(5, dtype=F64)], -1)
-    cost = RouteCost(_scene(goal=goal), tolerance_m=0.5)
+    cost = RouteCost(_scene(goal=goal), goal_steps("route", FeatureConfig()), tolerance_m=0.5)
     assert float(cost(_straight(8.0))) == 0.0
     off = _straight(8.0, y=1.5)
     assert float(cost(off)) == pytest.approx(5 * 1.0 ** 2, rel=1e-9)
     g = _grad(cost, off)[0, 0, :, 1]
     assert set(torch.nonzero(g).flatten().tolist()) == {9, 19, 29, 39, 49}
     torch.testing.assert_close(g[[9, 19, 29, 39, 49]], torch.full((5,), 2.0, dtype=F64))
+
+
+def _route_terms(scene, goal: str, features: FeatureConfig):
+    return GuidanceConfig(collision=0.0, offroad=0.0, route=1.0, comfort=0.0).terms(
+        scene, goal_steps(goal, features))
+
+
+def test_the_route_cost_uses_the_stores_goal_offsets():
+    """A store built with route goals at +2..+6 s: the route cost compares the plan at those
+    steps (19, ..., 59), not at the default +1..+5 s; the endpoint at its own +6 s."""
+    features = FeatureConfig(goal_route_offsets_s=(2.0, 3.0, 4.0, 5.0, 6.0), goal_endpoint_s=6.0)
+    assert goal_steps("route", features) == (19, 29, 39, 49, 59)
+    assert goal_steps("endpoint", features) == (59,)
+    steps = [19, 29, 39, 49, 59]
+    goal = torch.stack([8.0 * T[steps], torch.zeros(5, dtype=F64)], -1)
+    ((cost, w),) = _route_terms(_scene(goal=goal), "route", features)
+    assert isinstance(cost, RouteCost) and w == 1.0
+    assert float(cost(_straight(8.0))) == 0.0                  # on the goal points
+    g = _grad(cost, _straight(8.0, y=1.5))[0, 0, :, 1]
+    assert set(torch.nonzero(g).flatten().tolist()) == set(steps)
+    endpoint = _scene(goal=torch.tensor([[8.0 * float(T[59]), 0.0]], dtype=F64))
+    ((cost, _),) = _route_terms(endpoint, "endpoint", features)
+    assert float(cost(_straight(8.0))) == 0.0
+    # goal points and steps that disagree in number are an error, never a silent misfit
+    one_offset = FeatureConfig(goal_route_offsets_s=(2.0,))
+    with pytest.raises(ValueError, match="goal steps"):
+        RouteCost(_scene(goal=goal), goal_steps("route", one_offset))
+    with pytest.raises(ValueError, match="goal points' future steps"):
+        GuidanceConfig(route=1.0).terms(_scene(goal=goal))
+
+
+def test_a_model_without_a_goal_gets_no_route_cost(toy):
+    planner, batch, _ = toy
+    arrays = store_arrays(4, seed=3)
+    scene = scene_batch(arrays, slice(None), "none")
+    assert _route_terms(scene, "none", FeatureConfig()) == []
+    assert [type(c) for c, _ in GuidanceConfig().terms(scene, goal_steps("none", FeatureConfig()))
+            ] == [CollisionCost, OffroadCost, ComfortCost]
+    route_only = GuidanceConfig(collision=0.0, offroad=0.0, route=1.0, comfort=0.0)
+    guided = diffusion_predict(planner, 3, 8, seed=0, guidance=route_only, goal="none",
+                               features=FeatureConfig())(batch, arrays, 0)
+    plain = diffusion_predict(planner, 3, 8, seed=0)(batch, arrays, 0)
+    assert np.array_equal(guided, plain)
 
 
 def test_comfort_value_and_kinematics():
@@ -216,7 +263,8 @@ def test_guidance_lowers_the_offroad_cost(toy):
 
 def test_weight_zero_is_exactly_unguided_and_guided_is_seeded(toy):
     planner, batch, scene = toy
-    terms = GuidanceConfig(collision=1.0, offroad=1.0, route=1.0, comfort=1.0).terms(scene)
+    terms = GuidanceConfig(collision=1.0, offroad=1.0, route=1.0, comfort=1.0).terms(
+        scene, goal_steps("route", FeatureConfig()))
     plain = planner.sample(batch, k=4, num_steps=10, seed=5)
     zero = planner.sample(batch, k=4, num_steps=10, seed=5, guidance=[(c, 0.0) for c, _ in terms])
     assert torch.equal(plain, zero)
@@ -246,15 +294,44 @@ def test_the_trust_region_caps_each_step_in_metres(toy):
         float(total_cost(terms, codec.decode(z0[:, None].double())).sum())
 
 
-def test_guided_predictions_ignore_the_ground_truth_future(toy):
-    """diffusion_predict builds the costs from the scene arrays only: changing the stored
-    future changes no guided plan."""
+def _with_truth(arrays: dict, near: np.ndarray, seed: int) -> dict:
+    """arrays plus every ``future*`` and ``eval_*`` array of the schema, random for `seed`:
+    points (the futures, lanes, road edges) within a few metres of points of `near`
+    (N, K, 80, 2) (plans), where a cost reading them would feel them; masks mostly true."""
+    r = np.random.default_rng(seed)
+    n = len(arrays["agents"])
+    pool = near.reshape(n, -1, 2)
+    out = dict(arrays)
+    for s in sample_arrays(FeatureConfig(num_agents=A, points_per_polyline=K)):
+        if not s.name.startswith(("future", "eval_")):
+            continue
+        shape = (n, *s.shape)
+        if s.dtype == bool:
+            v = r.random(shape) < 0.7
+        elif len(s.shape) >= 2 and s.shape[-1] == 2:
+            pick = r.integers(0, pool.shape[1], size=(n, int(np.prod(s.shape[:-1]))))
+            v = np.take_along_axis(pool, pick[..., None], 1).reshape(shape)
+            v = v + r.normal(0, 1.5, shape)
+        else:
+            v = np.abs(r.normal(size=shape)) * 5 + 0.5
+        out[s.name] = v.astype(s.dtype)
+    return out
+
+
+def test_guided_predictions_ignore_the_ground_truth_and_the_eval_arrays(toy):
+    """Guided sampling with every cost on: new values in every ``future*`` and ``eval_*``
+    array (the logged future, the agents' futures, the ego size, the scoring map) change no
+    plan, bit for bit, while the guidance itself moves the plans."""
     planner, _, _ = toy
-    arrays = store_arrays(4, seed=3)
-    arrays["future"] = np.zeros((4, 80, 2), np.float32)
-    arrays["future_valid"] = np.ones((4, 80), bool)
-    predict = diffusion_predict(planner, 3, 8, seed=0, guidance=GuidanceConfig(route=1.0))
-    batch = scene_batch(arrays, slice(None), "route")
-    first = predict(batch, arrays, 0)
-    arrays["future"] = arrays["future"] + 50.0
-    assert np.array_equal(first, predict(batch, arrays, 0))
+    base = store_arrays(4, seed=3)
+    batch = scene_batch(base, slice(None), "route")
+    plain = diffusion_predict(planner, 3, 8, seed=0)(batch, base, 0)
+    one, two = _with_truth(base, plain, seed=0), _with_truth(base, plain, seed=1)
+    truth = [n for n in one if n.startswith(("future", "eval_"))]
+    assert len(truth) == 12 and all(not np.array_equal(one[n], two[n]) for n in truth)
+    guidance = GuidanceConfig(collision=1.0, offroad=1.0, route=1.0, comfort=1.0, scale=4.0)
+    predict = diffusion_predict(planner, 3, 8, seed=0, guidance=guidance,
+                                features=FeatureConfig())
+    first = predict(batch, one, 0)
+    assert np.array_equal(first, predict(batch, two, 0))
+    assert not np.array_equal(first, plain)

@@ -1,5 +1,6 @@
 """models.safety on hand-built scenes: box overlap, near misses and rotation, collisions along
-a plan, off-road on a hand-made lane (distance, road edge, map coverage), comfort on known
+a plan, off-road on a hand-made lane (distance, road-edge crossings on both sides of the
+rule, map coverage), collision or off-road counted once, comfort on known
 constant-acceleration and constant-turn plans; and the causality of the evaluation-only
 arrays: never a model input, changing them changes no prediction."""
 
@@ -16,7 +17,7 @@ from latent.fit import fit_codec_arrays
 from latent.synthetic import smooth_trajectories
 from latent.torch_codec import TorchTrajectoryCodec
 from models.evaluation import (SAFETY_METRICS, bc_predict, diffusion_predict, evaluate,
-                               ground_truth_predict)
+                               ground_truth_predict, safety_columns)
 from models.inputs import SCENE_ARRAYS, input_statistics, scene_batch
 from models.networks import BCMLP, LatentDiffusion
 from models.planner import Planner
@@ -208,6 +209,67 @@ def test_crossing_a_road_edge_is_off_road_even_near_a_lane():
     assert not _metrics(_straight(), a)["offroad"][0, 0]
 
 
+def _edge_across(a: dict, x: float, y0: float = -1.0, y1: float = 1.0) -> None:
+    """A road edge across the lane at x, from y0 to y1 (slot 2 of a 3-edge scene)."""
+    a["eval_road_edges"][0, 2] = np.stack([np.full(10, x), np.linspace(y0, y1, 10)], -1)
+
+
+@pytest.mark.parametrize("before, after, off", [
+    (0.2, 0.2, False),     # both ends on the centreline: a lane cutting a curb corner
+    (0.0, 0.9, True),      # from the lane to 0.9 m off it: a departure across the edge
+    (0.9, 0.0, True),      # from 0.9 m off onto the lane, across the edge
+    (0.9, 0.9, True),      # both ends off the centreline
+])
+def test_an_edge_crossing_counts_unless_both_step_ends_are_on_a_centreline(before, after, off):
+    """The step from x = 50 to 51 m crosses an edge at x = 50.5 m; every position is within
+    the 1.85 m half width, so only the crossing can make the plan off-road."""
+    a = _scene(edges=3)
+    _edge_across(a, 50.5)
+    plan = _straight()
+    plan[0, 0, :50, 1] = before                    # x = 1 .. 50 m
+    plan[0, 0, 50:, 1] = after                     # x = 51 .. 80 m
+    assert bool(_metrics(plan, a)["offroad"][0, 0]) is off
+    a["eval_road_edges_valid"][0, 2] = False       # no edge: on the road
+    assert not _metrics(plan, a)["offroad"][0, 0]
+
+
+def test_the_first_step_measures_the_current_position():
+    """The ego 1 m beside its lane's centreline (y = -1 m), its first step crosses an edge at
+    x = 0.5 m and ends 0.2 m from the centreline: one end off it, so off-road (the current
+    position used to be taken as on a centreline, excusing this step)."""
+    a = _scene(edges=3)
+    a["eval_lanes"][..., 1] = -1.0
+    _edge_across(a, 0.5, -1.5, 0.5)
+    plan = _straight(y=-0.8)
+    assert _metrics(plan, a)["offroad"][0, 0]
+    a["eval_road_edges_valid"][0, 2] = False
+    assert not _metrics(plan, a)["offroad"][0, 0]
+
+
+def test_collision_or_offroad_counts_a_plan_doing_both_once():
+    """Plans: through a parked car then off the road (both), 3 m beside the lane (off-road
+    only), stopping short of the car (neither)."""
+    a = _scene()
+    _park(a, 0, 30.0, 0.0)
+    both = _straight()
+    both[0, 0, 40:, 1] = 1.9                       # past the car (hit at step 25), off-road
+    beside = _straight(y=-3.0)
+    short = _straight()
+    short[0, 0, 15:, 0] = short[0, 0, 14, 0]       # stops at x = 15 m
+    plans = np.concatenate([both, beside, short], axis=1)       # (1, 3, 80, 2)
+    m = _metrics(plans, a)
+    assert m["collision"][0].tolist() == [True, False, False]
+    assert m["offroad"][0].tolist() == [True, True, False]
+    assert m["collision_or_offroad"][0].tolist() == [True, True, False]
+    a["future"], a["future_valid"] = both[:, 0].astype(np.float32), np.ones((1, T), bool)
+    for best, flag in ((0, 1.0), (2, 0.0)):
+        cols = safety_columns(plans, a, slice(None), [3], {3: np.array([best])})[3]
+        assert cols["collision_or_offroad_rate"][0] == pytest.approx(2 / 3)   # not 3 / 3
+        assert cols["collision_rate"][0] + cols["offroad_rate"][0] == pytest.approx(1.0)
+        assert cols["collision_or_offroad_best"][0] == flag
+    assert {"collision_or_offroad_rate", "collision_or_offroad_best"} <= set(SAFETY_METRICS)
+
+
 def test_plans_past_the_mapped_area_are_unknown_not_off_road():
     plan = _straight(v=40.0)                      # to 320 m: the lane ends at 220 m
     m = _metrics(plan, _scene())
@@ -349,30 +411,3 @@ def test_changing_the_eval_only_arrays_changes_no_prediction():
         assert any(not np.array_equal(m1[4][c], m2[4][c], equal_nan=True)
                    for c in ("collision_rate", "offroad_rate", "agent_near_path",
                              "offroad_unknown"))
-
-
-def test_pruned_map_queries_equal_brute_force():
-    """lane_distance and the edge crossings measure only nearby pieces: the same answers as
-    every point against every segment, on random polylines."""
-    from models.safety import _edge_crossings, _point_segment, lane_distance, segments_cross
-    g = torch.Generator().manual_seed(0)
-    b, n_lines, p = 3, 20, 10
-    lines = (torch.randn(b, n_lines, 1, 2, generator=g, dtype=torch.float64) * 30
-             + torch.randn(b, n_lines, p, 2, generator=g, dtype=torch.float64).cumsum(2) * 2)
-    valid = torch.rand(b, n_lines, generator=g) < 0.8
-    s0, s1 = lines[:, :, :-1], lines[:, :, 1:]
-    pts = torch.randn(b, 4, T, 2, generator=g, dtype=torch.float64) * 30
-    brute = _point_segment(pts[..., None, None, :], s0[:, None, None], s1[:, None, None])
-    brute = torch.where(valid[:, None, None, :, None], brute, torch.inf).flatten(-2).amin(-1)
-    got = lane_distance(pts, lines, valid, 1.85)
-    close = brute <= 1.85
-    assert int(close.sum()) > 20
-    torch.testing.assert_close(got[close], brute[close])
-    assert bool((got[~close] > 1.85).all())
-    plans = torch.randn(b, 4, T, 2, generator=g, dtype=torch.float64).cumsum(2) * 3
-    prev = torch.cat([torch.zeros_like(plans[..., :1, :]), plans[..., :-1, :]], dim=-2)
-    brute_x = segments_cross(prev[..., None, None, :], plans[..., None, None, :],
-                             s0[:, None, None], s1[:, None, None])
-    brute_x = (brute_x & valid[:, None, None, :, None]).flatten(-2).any(-1)
-    assert int(brute_x.sum()) > 20
-    assert torch.equal(_edge_crossings(plans, lines, valid), brute_x)

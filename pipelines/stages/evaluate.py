@@ -32,6 +32,7 @@ import polars as pl
 import torch
 import zarr
 
+from features.config import FeatureConfig
 from features.dataset import load_split
 from features.schema import SCHEMA_VERSION as SAMPLE_SCHEMA_VERSION
 from models.checkpoint import CheckpointError, load_checkpoint, restore_model
@@ -195,7 +196,9 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
 
 
-def _predictor(run: RunSpec, loaded: dict[str, Any], config: dict[str, Any]) -> Predict:
+def _predictor(run: RunSpec, loaded: dict[str, Any], config: dict[str, Any],
+               store_config: FeatureConfig) -> Predict:
+    """`store_config`: the scored store's features config (where its goal points are)."""
     if run.method == "ground_truth":
         return ground_truth_predict
     if run.variant is None:
@@ -207,7 +210,7 @@ def _predictor(run: RunSpec, loaded: dict[str, Any], config: dict[str, Any]) -> 
     guidance = guidance_config(config).scaled(run.guidance) if run.guidance else None
     return diffusion_predict(planner, config["k"], run.num_steps, config["seed"],
                              run.goal_mode, config["init_noise_scale"],
-                             config["cfg_weight"], guidance, model.config.goal)
+                             config["cfg_weight"], guidance, model.config.goal, store_config)
 
 
 def guidance_config(config: dict[str, Any]) -> GuidanceConfig:
@@ -253,6 +256,7 @@ def _evaluate(ctx: RunContext, out: Path, config: dict[str, Any], features: Mani
                                       rows)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     loaded = _load_models(ctx, models, device)
+    store_config = features_stage.check_config(features.config)
     ks = sorted({config["k"], config["k_womd"]}, reverse=True)
     fan_pos = _fanout_positions(index, config["fanout_scenes"])
     runs = {r.key: r for rs in plan.values() for r in rs}
@@ -262,8 +266,8 @@ def _evaluate(ctx: RunContext, out: Path, config: dict[str, Any], features: Mani
                        else models[r.variant].config["model"])
         goal = variant_cfg.get("goal", "route")
         p = variant_cfg.get("num_map_polylines", 0)
-        metrics, times, keep = evaluate(_predictor(r, loaded, config), arrays, goal, p, ks,
-                                        config["batch_scenes"], device, keep=fan_pos,
+        metrics, times, keep = evaluate(_predictor(r, loaded, config, store_config), arrays,
+                                        goal, p, ks, config["batch_scenes"], device, keep=fan_pos,
                                         truth=r.method == "ground_truth")
         kept[key] = keep
         for k in ks:

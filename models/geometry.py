@@ -1,0 +1,268 @@
+"""Planar geometry shared by the safety metrics (`models.safety`), the guidance costs
+(`models.guidance`) and the closed-loop simulator: pure torch, ego frame, metres, seconds,
+radians, 10 Hz. Everything broadcasts over leading axes unless a docstring names them.
+
+- boxes: :func:`boxes_overlap` (separating-axis test), :func:`box_signed_distance`;
+- segments and polylines: :func:`point_segment_distance`, :func:`segments_cross`,
+  :func:`bounding_circles`, :func:`polyline_distance` (nearest valid polyline, measured only
+  where a bounding circle comes near), :func:`step_crossings` (plan steps against polylines),
+  :func:`inside_convex` (points in a convex polygon);
+- motion: :func:`savgol_derivative` (Savitzky-Golay), :func:`motion_direction` and
+  :func:`plan_heading` (heading from the smoothed velocity, held while slow),
+  :func:`step_direction` (a differentiable direction of travel);
+- :class:`ComfortLimits`: nuPlan's comfort thresholds, the one copy.
+
+Plans are (B, K, T, 2): B scenes, K plans each, T future steps (step ``i`` is 0.1 (i + 1) s
+after the current step); the current position is the origin.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from features.config import STEP_S
+
+DT = STEP_S
+"""Seconds between steps (10 Hz)."""
+
+
+@dataclass(frozen=True)
+class ComfortLimits:
+    """nuPlan's comfort thresholds (``ego_is_comfortable``).
+
+    Attributes:
+        max_lon_accel, min_lon_accel: longitudinal acceleration bounds, m/s^2.
+        max_abs_lat_accel: |lateral acceleration| bound, m/s^2.
+        max_abs_lon_jerk: |longitudinal jerk| bound, m/s^3.
+        max_abs_jerk: jerk magnitude bound, m/s^3.
+    """
+
+    max_lon_accel: float = 2.40
+    min_lon_accel: float = -4.05
+    max_abs_lat_accel: float = 4.89
+    max_abs_lon_jerk: float = 4.13
+    max_abs_jerk: float = 8.37
+
+
+def cross(u: Tensor, v: Tensor) -> Tensor:
+    """z of the cross product of 2-d vectors u, v (..., 2): (...)."""
+    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+
+# ---------------------------------------------------------------- boxes
+
+
+def boxes_overlap(c1: Tensor, h1: Tensor, size1: Tensor, c2: Tensor, h2: Tensor,
+                  size2: Tensor) -> Tensor:
+    """Whether oriented boxes overlap with positive area (separating-axis test).
+
+    c (..., 2) centres, h (...) headings, size (..., 2) = (length, width); broadcastable.
+    Touching boxes do not overlap.
+    """
+    u1 = torch.stack([torch.cos(h1), torch.sin(h1)], dim=-1)
+    u2 = torch.stack([torch.cos(h2), torch.sin(h2)], dim=-1)
+    n1 = torch.stack([-u1[..., 1], u1[..., 0]], dim=-1)
+    n2 = torch.stack([-u2[..., 1], u2[..., 0]], dim=-1)
+    half1, half2 = 0.5 * size1, 0.5 * size2
+    d = c2 - c1
+    apart = torch.zeros(torch.broadcast_shapes(d.shape[:-1], h1.shape, h2.shape),
+                        dtype=torch.bool, device=d.device)
+    for axis in (u1, n1, u2, n2):
+        r1 = (half1[..., 0] * (u1 * axis).sum(-1).abs()
+              + half1[..., 1] * (n1 * axis).sum(-1).abs())
+        r2 = (half2[..., 0] * (u2 * axis).sum(-1).abs()
+              + half2[..., 1] * (n2 * axis).sum(-1).abs())
+        apart = apart | ((d * axis).sum(-1).abs() >= r1 + r2)
+    return ~apart
+
+
+def box_signed_distance(points: Tensor, centre: Tensor, cos_sin: Tensor, half: Tensor
+                        ) -> Tensor:
+    """Signed distance (...) of points (..., 2) to oriented boxes (centre (..., 2), heading
+    as (cos, sin) (..., 2), half extents (..., 2)); negative inside. Differentiable
+    everywhere (the outside distance carries 1e-12 m^2 under its square root)."""
+    d = points - centre
+    c, s = cos_sin[..., 0], cos_sin[..., 1]
+    local = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+    q = local.abs() - half
+    outside = (q.clamp(min=0).square().sum(-1) + 1e-12).sqrt()
+    inside = q.max(dim=-1).values.clamp(max=0)
+    return outside + inside
+
+
+# ---------------------------------------------------------------- segments and polylines
+
+
+def point_segment_distance(points: Tensor, a: Tensor, b: Tensor, eps: float = 0.0) -> Tensor:
+    """Distance (...) of points (..., 2) to segments a-b (..., 2); broadcasts.
+
+    eps (m^2) is added under the square root: 0 gives the exact distance, eps > 0 a finite
+    gradient where the distance is 0 (the guidance costs use 1e-12)."""
+    d = b - a
+    t = (((points - a) * d).sum(-1) / (d * d).sum(-1).clamp(min=1e-12)).clamp(0.0, 1.0)
+    off = points - (a + t[..., None] * d)
+    if eps == 0.0:
+        return torch.linalg.vector_norm(off, dim=-1)
+    return (off.square().sum(-1) + eps).sqrt()
+
+
+def segments_cross(p: Tensor, q: Tensor, a: Tensor, b: Tensor) -> Tensor:
+    """Whether segments p-q and a-b (..., 2) intersect (touching counts; a zero-length p-q
+    never does)."""
+    e, r = b - a, q - p
+    d1, d2 = cross(e, p - a), cross(e, q - a)
+    d3, d4 = cross(r, a - p), cross(r, b - p)
+    return (d1 * d2 <= 0) & (d3 * d4 <= 0) & ((r * r).sum(-1) > 0)
+
+
+def bounding_circles(polylines: Tensor) -> tuple[Tensor, Tensor]:
+    """Bounding circles (centre (B, L, 2), radius (B, L)) of polylines (B, L, P, 2): the
+    centre of the axis-aligned box, the farthest point's distance."""
+    centre = 0.5 * (polylines.amin(dim=2) + polylines.amax(dim=2))
+    radius = torch.linalg.vector_norm(polylines - centre[:, :, None], dim=-1).amax(dim=-1)
+    return centre, radius
+
+
+def near_pieces(points: Tensor, polylines: Tensor, valid: Tensor, within: Tensor | float
+                ) -> tuple[Tensor, Tensor, Tensor]:
+    """Indices (b, q, piece), each (n,), of the (point, valid polyline) pairs whose bounding
+    circle comes within `within` (a float, or (B, Q)) of the point; points (B, Q, 2),
+    polylines (B, L, P, 2), valid (B, L). Every other pair is farther apart than `within`."""
+    centre, radius = bounding_circles(polylines)
+    if isinstance(within, Tensor):
+        reach = radius[:, None, :] + within[..., None]                      # (B, Q, L)
+    else:
+        reach = (radius + within)[:, None, :]
+    near = torch.cdist(points, centre) <= reach
+    return (near & valid[:, None, :]).nonzero(as_tuple=True)
+
+
+def polyline_distance(points: Tensor, polylines: Tensor, valid: Tensor, within: float
+                      ) -> Tensor:
+    """Distance (B, K, T) from points (B, K, T, 2) to the nearest valid polyline
+    (B, L, P, 2) with valid (B, L), exact where it is <= `within`; elsewhere a value above
+    `within` (inf where no polyline is that near).
+
+    Only the polylines whose bounding circle comes within `within` of a point are measured
+    to it (segment by segment); the others are farther than `within`."""
+    flat = points.flatten(1, 2)                                                # (B, Q, 2)
+    b, q, piece = near_pieces(flat, polylines, valid, within)
+    out = torch.full(flat.shape[:2], torch.inf, dtype=points.dtype, device=points.device)
+    if b.numel():
+        line = polylines[b, piece]                                             # (n, P, 2)
+        d = point_segment_distance(flat[b, q][:, None], line[:, :-1], line[:, 1:]).amin(-1)
+        out = out.flatten().scatter_reduce(0, b * flat.shape[1] + q, d, reduce="amin")
+    return out.view(points.shape[:-1])
+
+
+def previous_positions(plans: Tensor) -> Tensor:
+    """(..., T, 2): the position before each step of plans (..., T, 2), the current
+    position (the origin) before the first."""
+    return torch.cat([torch.zeros_like(plans[..., :1, :]), plans[..., :-1, :]], dim=-2)
+
+
+def step_crossings(plans: Tensor, polylines: Tensor, valid: Tensor) -> Tensor:
+    """(B, K, T) bool: the plan's step t (from the previous position, the first from the
+    origin) crosses a segment of a valid polyline (B, L, P, 2), valid (B, L).
+
+    Only the polylines whose bounding circle comes within half a step of the step's
+    midpoint can meet it; the exact test runs on those."""
+    p0, p1 = previous_positions(plans).flatten(1, 2), plans.flatten(1, 2)    # (B, Q, 2)
+    half = 0.5 * torch.linalg.vector_norm(p1 - p0, dim=-1)                   # (B, Q)
+    b, q, piece = near_pieces(0.5 * (p0 + p1), polylines, valid, half)
+    out = torch.zeros(p0.shape[:2], dtype=torch.bool, device=plans.device)
+    if b.numel():
+        line = polylines[b, piece]                                           # (n, P, 2)
+        hit = segments_cross(p0[b, q][:, None], p1[b, q][:, None], line[:, :-1],
+                             line[:, 1:]).any(-1)
+        out[b[hit], q[hit]] = True
+    return out.view(plans.shape[:-1])
+
+
+def inside_convex(points: Tensor, hull: Tensor) -> Tensor:
+    """(B, K, T) bool: points (B, K, T, 2) inside or on their scene's counter-clockwise
+    convex polygon (B, H, 2) (padded by repeating a vertex); False for a polygon without
+    area (all its edges of zero length)."""
+    a, b = hull, torch.roll(hull, -1, dims=1)                         # (B, H, 2)
+    e = (b - a)[:, None, None]                                        # (B, 1, 1, H, 2)
+    rel = points[..., None, :] - a[:, None, None]                     # (B, K, T, H, 2)
+    length = torch.linalg.vector_norm(e, dim=-1)
+    area = (length > 0).any(-1)
+    return ((cross(e, rel) >= 0) | (length == 0)).all(-1) & area
+
+
+# ---------------------------------------------------------------- motion
+
+
+@lru_cache(maxsize=16)
+def _savgol_rows(window: int, order: int, deriv: int) -> np.ndarray:
+    """(W, W): row r = the weights giving the `deriv`-th derivative (per step^deriv) of the
+    degree-`order` least-squares polynomial through W samples, evaluated at sample r."""
+    x = np.arange(window, dtype=np.float64)
+    vander = np.vander(x - (window - 1) / 2, order + 1, increasing=True)      # (W, order+1)
+    fit = np.linalg.pinv(vander)                                              # coefficients
+    powers = np.arange(order + 1)
+    factor = np.array([np.prod(np.arange(p - deriv + 1, p + 1)) if p >= deriv else 0.0
+                       for p in powers])
+    shift = np.clip(powers - deriv, 0, None)
+    at = (x - (window - 1) / 2)[:, None] ** shift[None, :] * factor[None, :]  # (W, order+1)
+    return at @ fit
+
+
+def savgol_derivative(y: Tensor, window: int, order: int, deriv: int, dt: float = DT
+                      ) -> Tensor:
+    """Savitzky-Golay derivative (..., T) along the last axis of y (..., T) (T >= window):
+    each point from the window centred on it, the first / last window near the ends."""
+    t_len = y.shape[-1]
+    h = window // 2
+    coef = torch.as_tensor(_savgol_rows(window, order, deriv), dtype=y.dtype, device=y.device)
+    windows = y.unfold(-1, window, 1)                                 # (..., T-W+1, W)
+    i = torch.arange(t_len, device=y.device)
+    start = (i - h).clamp(0, t_len - window)
+    rows = coef[i - start]                                            # (T, W)
+    return (windows[..., start, :] * rows).sum(-1) / dt ** deriv
+
+
+def motion_direction(vel: Tensor, min_motion_m: float) -> tuple[Tensor, Tensor]:
+    """Unit travel direction (hx, hy), each (..., S), of velocities vel (2, ..., S) (m/s):
+    the velocity's direction, held while slower than min_motion_m per step, (1, 0) (the
+    current heading in the ego frame) before any motion."""
+    speed = torch.linalg.vector_norm(vel, dim=0)
+    moving = speed * DT >= min_motion_m
+    t = torch.arange(speed.shape[-1], device=vel.device).expand_as(speed)
+    last = torch.where(moving, t, torch.full_like(t, -1)).cummax(dim=-1).values
+    idx = last.clamp(min=0)
+    hx = torch.gather(vel[0] / speed.clamp(min=1e-9), -1, idx)
+    hy = torch.gather(vel[1] / speed.clamp(min=1e-9), -1, idx)
+    still = last < 0
+    return (torch.where(still, torch.ones_like(hx), hx),
+            torch.where(still, torch.zeros_like(hy), hy))
+
+
+def plan_heading(plans: Tensor, min_motion_m: float = 0.05, history: Tensor | None = None,
+                 window: int = 9) -> Tensor:
+    """Heading of the direction of travel (B, K, T) of plans (B, K, T, 2): the direction of
+    the Savitzky-Golay velocity (`window` steps, cubic) along `history` (B, H, 2) followed by
+    the plan (without history: the origin, the current position, then the plan), so that
+    10 Hz jitter of a plan does not spin its box; a step slower than `min_motion_m` per
+    0.1 s keeps the last heading of a real motion (0 before any)."""
+    if history is None:
+        history = torch.zeros(plans.shape[0], 1, 2, dtype=plans.dtype, device=plans.device)
+    series = torch.cat([history[:, None].expand(-1, plans.shape[1], -1, -1), plans], dim=-2)
+    vel = savgol_derivative(series.movedim(-1, 0), window, 3, 1)
+    hx, hy = motion_direction(vel, min_motion_m)
+    return torch.atan2(hy, hx)[..., history.shape[1]:]
+
+
+def step_direction(plans: Tensor, floor_m: float = 0.05) -> Tensor:
+    """Unit direction of travel (..., T, 2) of plans (..., T, 2), differentiable: the step
+    from the previous waypoint (the first from the origin) plus `floor_m` along the current
+    heading (+x), so a stopped plan keeps the current heading instead of an undefined one."""
+    step = plans - previous_positions(plans)
+    step = step + torch.tensor([floor_m, 0.0], dtype=plans.dtype, device=plans.device)
+    return step / step.norm(dim=-1, keepdim=True)
