@@ -19,7 +19,6 @@ network: a real bucket adds latency per request, which hurts the many small Zarr
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import sys
@@ -29,6 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _cli import parser  # noqa: E402
 from tests._s3server import S3Server  # noqa: E402
 
 BUCKET = "bench-artifacts"
@@ -61,11 +61,15 @@ def _features_store(args, tmp: Path):
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--artifacts", default="demo_out/artifacts")
-    ap.add_argument("--scenarios", type=int, default=512)
-    ap.add_argument("--items", type=int, default=1024)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap = parser(__doc__)
+    ap.add_argument("--artifacts", default="demo_out/artifacts",
+                    help="artifact store whose newest features artifact is measured")
+    ap.add_argument("--scenarios", type=int, default=512,
+                    help="synthetic scenarios of the features artifact built where the store "
+                         "has none")
+    ap.add_argument("--items", type=int, default=1024,
+                    help="SampleDataset items read in order (at most the training samples)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per number (median)")
     args = ap.parse_args()
 
     srv = S3Server()

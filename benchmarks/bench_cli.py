@@ -30,7 +30,6 @@ On a shared machine the numbers are noisy: compare medians, and rerun.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
@@ -41,6 +40,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from _cli import parser
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_SAMPLE = REPO.parent / "shared" / "womd_samples" / "motion_data_one_scenario.tfrecord"
@@ -149,12 +150,17 @@ def _report_tree(name: str, one: list[dict], many: list[dict], helps: list[float
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser(__doc__)
     ap.add_argument("--records", choices=("real", "synthetic"),
-                    default="real" if REAL_SAMPLE.is_file() else "synthetic")
-    ap.add_argument("--per-shard", type=int, default=150)
-    ap.add_argument("--shards", type=int, default=4)
-    ap.add_argument("--repeats", type=int, default=3)
+                    default="real" if REAL_SAMPLE.is_file() else "synthetic",
+                    help="records of the curate / features rows (real: the WOMD sample, "
+                         "replicated)")
+    ap.add_argument("--per-shard", type=int, default=150, help="records per shard")
+    ap.add_argument("--shards", type=int, default=4,
+                    help="shards of the marginal-rate and `run data` rows")
+    ap.add_argument("--repeats", type=int, default=3, help="runs per number (median)")
+    ap.add_argument("--no-warm", action="store_true",
+                    help="leave out the untimed warm-up run (numbers then include cold caches)")
     ap.add_argument("--tree", type=Path, action="append", default=[],
                     help="a checkout whose CLI is run (default: this one); give two (e.g. a "
                          "base worktree and this one) to interleave their runs")
@@ -173,8 +179,8 @@ def main() -> None:
               f"per shard, 1 and {args.shards} shards ({mb:.0f} MB); {os.cpu_count()} cores, "
               f"load average {os.getloadavg()[0]:.1f} at start; medians of {args.repeats}, "
               f"the trees' runs interleaved")
-        for i, tree in enumerate(trees):  # warm: the OS file cache, numba's on-disk cache
-            cli(tree, "--help")
+        for i, tree in enumerate([] if args.no_warm else trees):  # warm: the OS file cache,
+            cli(tree, "--help")                                      # numba's on-disk cache
             curate_features(tree, small, work / f"warm{i}", overrides)
         helps = {t: [] for t in trees}
         one = {t: [] for t in trees}

@@ -28,13 +28,15 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _cli import parser  # noqa: E402
 from _model_inputs import synthetic_arrays  # noqa: E402
 from _timing import load_average  # noqa: E402
 
 from latent.fit import fit_codec_arrays  # noqa: E402
 from latent.torch_codec import TorchTrajectoryCodec  # noqa: E402
 from models.config import preset  # noqa: E402
-from models.guidance import GuidanceConfig  # noqa: E402
+from features.config import FeatureConfig  # noqa: E402
+from models.guidance import GuidanceConfig, goal_steps  # noqa: E402
 from models.inputs import scene_batch  # noqa: E402
 from models.networks import LatentDiffusion  # noqa: E402
 from models.planner import Planner  # noqa: E402
@@ -55,14 +57,15 @@ def bench_size(name: str, arrays: dict[str, np.ndarray], codec: TorchTrajectoryC
     batch = scene_batch(arrays, rows, cfg.goal, cfg.num_map_polylines)
     scene = scene_batch(arrays, rows, cfg.goal, 0)     # the costs see every stored polyline
     guidance = args.guidance
-    terms = guidance.terms(scene)
+    steps = goal_steps(cfg.goal, FeatureConfig())   # the synthetic store's layout
+    terms = guidance.terms(scene, steps)
 
     def plain() -> None:
         planner.sample(batch, k=args.k, num_steps=args.num_steps, seed=0)
 
     def guided() -> None:
         planner.sample(batch, k=args.k, num_steps=args.num_steps, seed=0,
-                       guidance=guidance.terms(scene), guidance_schedule=guidance.schedule)
+                       guidance=guidance.terms(scene, steps), guidance_schedule=guidance.schedule)
 
     plain(), guided()                                    # warm-up
     a, b = [], []
@@ -90,16 +93,17 @@ def bench_size(name: str, arrays: dict[str, np.ndarray], codec: TorchTrajectoryC
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser(__doc__)
     ap.add_argument("--sizes", default="demo,paper", help="comma-separated presets")
     ap.add_argument("--scenes", type=int, default=64, help="scenes per batch (evaluate's 64)")
-    ap.add_argument("--k", type=int, default=20)
-    ap.add_argument("--num-steps", type=int, default=100)
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--k", type=int, default=20, help="samples per scene")
+    ap.add_argument("--num-steps", type=int, default=100, help="DDIM steps N")
+    ap.add_argument("--repeats", type=int, default=5, help="timed runs of each (median)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--active-fraction", type=float, default=None,
                     help="override the schedule's share of guided steps")
-    ap.add_argument("--inner-steps", type=int, default=None)
+    ap.add_argument("--inner-steps", type=int, default=None,
+                    help="override the schedule's gradient steps per guided step")
     args = ap.parse_args()
     g = GuidanceConfig()
     overrides = {k: v for k, v in (("active_fraction", args.active_fraction),

@@ -13,7 +13,6 @@ Every number is the median over ``--repeats`` runs.
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import resource
@@ -31,6 +30,8 @@ from latent.fit import fit_codec, fit_latent_range, fit_pca_stream
 from latent.isotropic import IsotropicConfig, fit_isotropic
 from latent.synthetic import smooth_trajectories
 from latent.torch_codec import TorchTrajectoryCodec
+
+from _cli import parser
 
 
 def make_data(n: int, seed: int = 0, block: int = 65536) -> np.ndarray:
@@ -75,10 +76,11 @@ def bench_fit(
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000])
-    ap.add_argument("--chunk", type=int, default=65536)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap = parser(__doc__)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000],
+                    help="trajectories of each fit")
+    ap.add_argument("--chunk", type=int, default=65536, help="rows per streamed chunk")
+    ap.add_argument("--repeats", type=int, default=3, help="runs per number (median)")
     ap.add_argument("--batch", type=int, default=65536, help="codec throughput batch size")
     ap.add_argument("--robust", action="store_true", help="also time robust (0.1%%/99.9%% quantile) bounds")
     args = ap.parse_args()

@@ -79,6 +79,7 @@ from models.networks import LatentDiffusion, parameter_count
 from models.planner import Planner
 from models.schedule import NoiseSchedule
 
+from _cli import parser
 from _model_inputs import (BATCH, TRAIN_READS, chunk_rows, store_bytes, synthetic_arrays,
                            write_store)
 from _timing import Timed, flops_of, load_average, repeat, timed
@@ -153,7 +154,7 @@ def bench_training(args: argparse.Namespace, arrays: dict[str, np.ndarray], z: n
     torch.set_num_threads(args.train_threads)
     paper, _ = preset("paper")
     demo, _ = preset("demo")
-    rows = slice(0, BATCH)
+    rows = slice(0, args.batch)
     z0 = torch.from_numpy(z[rows])
     full = scene_batch(arrays, rows, paper.goal, paper.num_map_polylines)
     jobs = {}
@@ -183,7 +184,7 @@ def bench_training(args: argparse.Namespace, arrays: dict[str, np.ndarray], z: n
 
 
 def print_training(jobs: dict[str, TrainJob], args: argparse.Namespace) -> float:
-    print(f"## 1. Training: batch {BATCH}, {args.train_threads} threads, full optimiser steps "
+    print(f"## 1. Training: batch {args.batch}, {args.train_threads} threads, full optimiser steps "
           f"(median of {args.steps} after {args.warmup} warm-up, interleaved; {load_average()})\n")
     print("| model | params | encoder | denoiser | GFLOP/step | step (s) | samples/s | GFLOP/s "
           "| CPU busy | vs paper |")
@@ -194,9 +195,10 @@ def print_training(jobs: dict[str, TrainJob], args: argparse.Namespace) -> float
         enc = f"{parameter_count(m.encoder):,}" if hasattr(m, "encoder") else "-"
         den = f"{parameter_count(m.denoiser):,}" if hasattr(m, "denoiser") else "-"
         print(f"| {job.name} | {parameter_count(m):,} | {enc} | {den} | {job.flops / 1e9:.1f} "
-              f"| {t:.3f} | {BATCH / t:,.1f} | {job.flops / 1e9 / t:.1f} | {job.times.busy:.2f} "
+              f"| {t:.3f} | {args.batch / t:,.1f} | {job.flops / 1e9 / t:.1f} "
+              f"| {job.times.busy:.2f} "
               f"| {base / t:.2f}x |")
-    ours, plain = BATCH / base, BATCH / jobs["plain MLP"].times.median
+    ours, plain = args.batch / base, args.batch / jobs["plain MLP"].times.median
     nodrop = jobs["paper, dropout=0"].times.median
     flop_ratio = jobs["paper"].flops / jobs["plain MLP"].flops
     print(f"\nours / plain MLP of its size: {ours / plain:.4f} (the plain MLP is "
@@ -208,10 +210,10 @@ def print_training(jobs: dict[str, TrainJob], args: argparse.Namespace) -> float
 
 # -- 2. data loading -----------------------------------------------------------------------------
 
-def _loader_rate(dataset: SampleDataset, workers: int, batches: int) -> Timed:
+def _loader_rate(dataset: SampleDataset, workers: int, batches: int, batch: int) -> Timed:
     """Seconds per batch of a shuffled DataLoader; the first includes creating the iterator
     (the workers' start: fork), so prefetching cannot make the rate look higher than it is."""
-    loader = DataLoader(dataset, batch_size=BATCH, shuffle=True, num_workers=workers,
+    loader = DataLoader(dataset, batch_size=batch, shuffle=True, num_workers=workers,
                         generator=torch.Generator().manual_seed(0))
     out = Timed([], [])
     t0, c0 = time.perf_counter(), time.process_time()
@@ -239,9 +241,9 @@ def _cold_rate(dataset: SampleDataset, items: int) -> Timed:
     return out
 
 
-def _training_epoch(data: SplitData, cfg: ModelConfig) -> Timed:
+def _training_epoch(data: SplitData, cfg: ModelConfig, batch_size: int) -> Timed:
     """One epoch of Trainer._batch from a fresh MapReader: seconds per batch."""
-    order = BatchOrder(data, BATCH, seed=0)
+    order = BatchOrder(data, batch_size, seed=0)
     reader = MapReader(data)
     out = Timed([], [])
     for step in range(order.steps_per_epoch):
@@ -266,9 +268,9 @@ def bench_loaders(args: argparse.Namespace, store: Path, z: np.ndarray, model_ra
     for workers in (0, 2):
         if workers > args.max_workers:
             continue
-        t = _loader_rate(ds, workers, args.loader_batches)
+        t = _loader_rate(ds, workers, args.loader_batches, args.batch)
         rows.append((f"SampleDataset, shuffled DataLoader, {workers} workers",
-                     BATCH * len(t.wall) / sum(t.wall), f"{len(t.wall)} batches"))
+                     args.batch * len(t.wall) / sum(t.wall), f"{len(t.wall)} batches"))
     t = _cold_rate(SampleDataset(store, names=TRAIN_READS, return_index=False), args.cold_items)
     rows.append(("SampleDataset, every array misses (shuffled, store >> chunks)",
                  len(t.wall) / sum(t.wall), f"{len(t.wall)} items, in-process"))
@@ -277,14 +279,17 @@ def bench_loaders(args: argparse.Namespace, store: Path, z: np.ndarray, model_ra
         data = load_split_data(group, z, np.ones(n, bool), paper.num_map_polylines, limit)
         w = time.perf_counter() - t0
         assert (data.map_in_memory is not None) == (limit > 0)
-        t = _training_epoch(data, paper)
-        rows.append((f"training path (models.data), {label}", BATCH * len(t.wall) / sum(t.wall),
+        t = _training_epoch(data, paper, args.batch)
+        rows.append((f"training path (models.data), {label}",
+                     args.batch * len(t.wall) / sum(t.wall),
                      f"1 epoch, {len(t.wall)} batches; load_split_data {w:.2f} s"))
-    print(f"## 2. Data loading: batches of {BATCH}, {n:,} samples, 2 threads ({load_average()})\n")
+    print(f"## 2. Data loading: batches of {args.batch}, {n:,} samples, 2 threads "
+          f"({load_average()})\n")
     print("| loader | samples/s | ms per batch | loader / paper training | notes |")
     print("|---|---:|---:|---:|---|")
     for name, rate, note in rows:
-        print(f"| {name} | {rate:,.0f} | {1e3 * BATCH / rate:,.1f} | {rate / model_rate:,.1f}x "
+        print(f"| {name} | {rate:,.0f} | {1e3 * args.batch / rate:,.1f} "
+              f"| {rate / model_rate:,.1f}x "
               f"| {note} |")
     print()
     return rows
@@ -360,7 +365,7 @@ def bench_eval(args: argparse.Namespace, arrays: dict[str, np.ndarray], codec: T
     planner = Planner(LatentDiffusion(cfg), TorchTrajectoryCodec.from_codec(codec))
     n = min(args.eval_scenes, len(arrays["future"]))
     sub = {name: a[:n] for name, a in arrays.items()}
-    ks = sorted({args.k, 6}, reverse=True)
+    ks = sorted({args.k, min(6, args.k)}, reverse=True)
     predict = diffusion_predict(planner, args.k, args.num_steps, seed=0)
     bs = 64
     planner.sample(scene_batch(sub, slice(0, 2), cfg.goal, cfg.num_map_polylines), 2, 2)  # warm
@@ -371,8 +376,9 @@ def bench_eval(args: argparse.Namespace, arrays: dict[str, np.ndarray], codec: T
         runs.append(w)
         busy.append(c / w)
     wall, pred = statistics.median(runs), statistics.median(predict_s)
-    fake = np.zeros((bs, args.k, 80, 2))
-    metric_s = repeat(lambda: score(fake, sub, slice(0, bs), ks), 3).median
+    mb = min(bs, n)                      # the metrics' batch: at most the scenes there are
+    fake = np.zeros((mb, args.k, 80, 2))
+    metric_s = repeat(lambda: score(fake, sub, slice(0, mb), ks), 3).median
     print(f"## 4. Evaluation: models.evaluation.evaluate, K = {args.k}, N = {args.num_steps}, "
           f"batch_scenes = {bs}, {n} scenes, metrics for K in {tuple(ks)}, "
           f"{args.eval_threads} threads "
@@ -383,8 +389,8 @@ def bench_eval(args: argparse.Namespace, arrays: dict[str, np.ndarray], codec: T
     fps = sampling["flops_per_scene"]
     print(f"| predict (Planner.sample, batches of {bs}) | {n / pred:,.1f} | {1e3 * pred / n:,.2f} "
           f"| {fps * n / pred / 1e9:.1f} |")
-    print(f"| metrics alone (score, batch of {bs}) | {bs / metric_s:,.0f} "
-          f"| {1e3 * metric_s / bs:.3f} | - |")
+    print(f"| metrics alone (score, batch of {mb}) | {mb / metric_s:,.0f} "
+          f"| {1e3 * metric_s / mb:.3f} | - |")
     print(f"| evaluate end to end (predict + batching + metrics) | {n / wall:,.1f} "
           f"| {1e3 * wall / n:,.2f} | {fps * n / wall / 1e9:.1f} |")
     print(f"| beside: latency of 1 scene, 1 thread | {1 / sampling['latency_s']:,.1f} "
@@ -394,9 +400,11 @@ def bench_eval(args: argparse.Namespace, arrays: dict[str, np.ndarray], codec: T
 # -- main ----------------------------------------------------------------------------------------
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser(__doc__)
     ap.add_argument("--quick", action="store_true",
                     help="about 1 minute: fewer steps, repeats, scenes and a smaller store")
+    ap.add_argument("--batch", type=int, default=BATCH,
+                    help="training and data-loading batch size")
     ap.add_argument("--steps", type=int, default=5, help="timed training steps per model")
     ap.add_argument("--warmup", type=int, default=2, help="warm-up training steps per model")
     ap.add_argument("--store-samples", type=int, default=4096,
@@ -406,18 +414,22 @@ def main() -> None:
     ap.add_argument("--loader-batches", type=int, default=5,
                     help="DataLoader batches timed (the first included)")
     ap.add_argument("--max-workers", type=int, default=2, help="largest DataLoader num_workers")
-    ap.add_argument("--cold-items", type=int, default=64)
-    ap.add_argument("--k", type=int, default=20)
+    ap.add_argument("--cold-items", type=int, default=64,
+                    help="SampleDataset items read with every array missing its cache")
+    ap.add_argument("--k", type=int, default=20, help="samples per scene K")
     ap.add_argument("--num-steps", type=int, default=100, help="DDIM steps N")
-    ap.add_argument("--latency-repeats", type=int, default=30)
-    ap.add_argument("--batch-scenes", type=int, nargs="+", default=[16, 64, 256])
-    ap.add_argument("--batch-repeats", type=int, default=3)
+    ap.add_argument("--latency-repeats", type=int, default=30,
+                    help="timed 1-scene sampling calls (median)")
+    ap.add_argument("--batch-scenes", type=int, nargs="+", default=[16, 64, 256],
+                    help="scene batch sizes B of the batched sampling rows")
+    ap.add_argument("--batch-repeats", type=int, default=3,
+                    help="timed runs per batch size (median)")
     ap.add_argument("--batch-budget", type=float, default=15.0,
                     help="seconds of timed runs per batch size (at least one run)")
-    ap.add_argument("--eval-scenes", type=int, default=128)
-    ap.add_argument("--eval-repeats", type=int, default=1)
-    ap.add_argument("--train-threads", type=int, default=2)
-    ap.add_argument("--eval-threads", type=int, default=2)
+    ap.add_argument("--eval-scenes", type=int, default=128, help="scenes evaluated")
+    ap.add_argument("--eval-repeats", type=int, default=1, help="evaluation runs (median)")
+    ap.add_argument("--train-threads", type=int, default=2, help="torch threads of section 1")
+    ap.add_argument("--eval-threads", type=int, default=2, help="torch threads of section 4")
     args = ap.parse_args()
     if args.quick:
         args.steps, args.warmup, args.store_samples = 2, 1, 1024
@@ -448,8 +460,9 @@ def main() -> None:
             n = len(arrays["future"])
             print(f"store {store}: {n:,} samples, "
                   f"{store_bytes(store) / n:,.0f} bytes/sample stored")
-        if n < BATCH:
-            raise SystemExit(f"the store needs at least {BATCH} samples, it has {n}")
+        if n < args.batch:
+            raise SystemExit(f"the store needs at least {args.batch} samples (--batch), it "
+                             f"has {n}")
         codec = fit_codec_arrays(arrays["future"].astype(np.float64), arrays["future_valid"])
         z = np.clip(codec.encode(arrays["future"].astype(np.float64)), -1, 1).astype(np.float32)
         print()

@@ -17,7 +17,6 @@ network: real buckets add latency and bandwidth limits that read-ahead hides onl
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import io
 import os
@@ -28,6 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _cli import parser  # noqa: E402
 from tests._s3server import S3Server  # noqa: E402
 
 BUCKET = "bench-womd"
@@ -43,11 +43,13 @@ def _best(fn, repeat: int) -> float:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scenarios", type=int, default=64)
-    ap.add_argument("--shards", type=int, default=4)
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap = parser(__doc__)
+    ap.add_argument("--scenarios", type=int, default=64,
+                    help="WOMD-size synthetic scenarios, over all shards")
+    ap.add_argument("--shards", type=int, default=4, help="shards written and uploaded")
+    ap.add_argument("--workers", type=int, default=2,
+                    help="LocalCluster processes of the CLI runs (1: in-process tasks)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of the read rows (best of)")
     args = ap.parse_args()
 
     srv = S3Server()

@@ -1,7 +1,7 @@
 """TFRecord read throughput (CRC on) and Scenario decode latency.
 
     python benchmarks/bench_read_decode.py [--mb 512] [--repeats 15] [--synthetic 20]
-                                           [--input DIR]
+                                           [--synthetic-size real] [--input DIR] [--no-real]
 
 Prints a table of medians. Reading is measured from the page cache (the shard is read once
 before timing). Decode is measured per record on one core: the fast path, the reference path
@@ -14,7 +14,6 @@ tests/_reencode.py) and the fast path timed on it, with the ratio to the canonic
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import tempfile
 import time
@@ -30,6 +29,8 @@ REAL = Path(__file__).resolve().parents[2] / "shared" / "womd_samples" / \
     "motion_data_one_scenario.tfrecord"
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from _reencode import reencode  # noqa: E402  (the tests' re-encoder, shared)
+
+from _cli import parser  # noqa: E402
 
 ENCODINGS = {"reversed field order": dict(reverse=True),
              "defaults dropped": dict(drop_defaults=True),
@@ -93,15 +94,19 @@ def decode_rows(name: str, records: list[bytes], repeats: int) -> list[tuple]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = parser(__doc__)
     ap.add_argument("--mb", type=int, default=512, help="size of the shard read back")
-    ap.add_argument("--repeats", type=int, default=15)
-    ap.add_argument("--synthetic", type=int, default=20, help="synthetic real-size records")
+    ap.add_argument("--repeats", type=int, default=15, help="timed runs per record (median)")
+    ap.add_argument("--synthetic", type=int, default=20, help="synthetic records")
+    ap.add_argument("--synthetic-size", choices=("real", "small"), default="real",
+                    help="their size (real: WOMD-sized)")
+    ap.add_argument("--no-real", action="store_true",
+                    help="leave out the real WOMD sample (measured by default where present)")
     ap.add_argument("--input", type=Path, help="a folder of real shards to measure too")
     ap.add_argument("--max-records", type=int, default=50, help="records read from --input")
     args = ap.parse_args()
     sources: list[tuple[str, list[bytes]]] = []
-    if REAL.is_file():
+    if REAL.is_file() and not args.no_real:
         sources.append(("real WOMD sample", [r.data for r in read_records(REAL)]))
     if args.input:
         from womd_curation.sources import find_shards
@@ -115,8 +120,9 @@ def main() -> None:
     try:
         from womd_curation.synthetic import SyntheticConfig, make_scenario
 
-        cfg = SyntheticConfig(num_scenarios=args.synthetic, num_shards=1, seed=0, size="real")
-        sources.append(("synthetic, real size", [
+        cfg = SyntheticConfig(num_scenarios=args.synthetic, num_shards=1, seed=0,
+                              size=args.synthetic_size)
+        sources.append((f"synthetic, {args.synthetic_size} size", [
             make_scenario(cfg, i).SerializeToString(deterministic=True)
             for i in range(args.synthetic)]))
     except ImportError:

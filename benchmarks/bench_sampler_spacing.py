@@ -12,7 +12,6 @@ minADE / minFDE (metres) and the first timestep.
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +24,8 @@ from models.planner import Planner
 from models.samplers import DDIMConfig, DDIMSampler
 from pipelines.artifacts import ArtifactStore
 
+from _cli import parser
+
 
 def _route_model(store: ArtifactStore):
     hits = [m for m in store.list_stage("train") if m.config["model"]["model"] == "diffusion"
@@ -35,11 +36,13 @@ def _route_model(store: ArtifactStore):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--artifacts", type=Path, default=Path("demo_out/artifacts"))
-    ap.add_argument("--samples", type=int, default=200)
-    ap.add_argument("--steps", type=int, nargs="+", default=[10, 50, 100, 200])
-    ap.add_argument("--threads", type=int, default=2)
+    ap = parser(__doc__)
+    ap.add_argument("--artifacts", type=Path, default=Path("demo_out/artifacts"),
+                    help="artifact store with a diffusion/route train artifact")
+    ap.add_argument("--samples", type=int, default=200, help="first N validation samples")
+    ap.add_argument("--steps", type=int, nargs="+", default=[10, 50, 100, 200],
+                    help="DDIM step counts N")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     store = ArtifactStore(args.artifacts)

@@ -18,7 +18,6 @@ features stage on N and 4N shards (a streamed stage does not grow with N).
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import subprocess
@@ -30,6 +29,8 @@ from pathlib import Path
 from pipelines.stages.curate import curate_shard, plan_tasks
 from pipelines.stages.features import features_shard
 from womd_curation.synthetic import SyntheticConfig, generate_shards
+
+from _cli import parser
 
 DEFAULT_CURATE = {"min_displacement_m": 1.0, "max_consecutive_invalid": 4, "ego": "sdc",
                   "require_valid_at_current": True}
@@ -145,12 +146,14 @@ def driver_rss_mb(shards_root: Path, art: Path) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenarios-per-shard", type=int, default=100)
-    ap.add_argument("--shards", type=int, default=8)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap = parser(__doc__)
+    ap.add_argument("--scenarios-per-shard", type=int, default=100,
+                    help="WOMD-sized synthetic scenarios per shard")
+    ap.add_argument("--shards", type=int, default=8, help="synthetic shards")
+    ap.add_argument("--repeats", type=int, default=3, help="runs per number (median)")
     ap.add_argument("--input", type=Path, help="a folder of real shards (per-core rows only)")
-    ap.add_argument("--ego", default="sdc", choices=("sdc", "tracks_to_predict"))
+    ap.add_argument("--ego", default="sdc", choices=("sdc", "tracks_to_predict"),
+                    help="curate.ego of the per-core rows")
     ap.add_argument("--per-core-only", action="store_true",
                     help="skip the cluster scaling and memory rows")
     args = ap.parse_args()

@@ -37,6 +37,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
+from _cli import parser  # noqa: E402
+
 
 def train_once(store: Path, out: Path, args: argparse.Namespace) -> None:
     """One run (this process, or this rank under torchrun); rank 0 writes out/rates.json."""
@@ -93,14 +95,19 @@ def run(cmd: list[str], threads: int, out: Path) -> list[float]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", default="demo")
-    ap.add_argument("--steps", type=int, default=30)
-    ap.add_argument("--batch", type=int, default=256)
-    ap.add_argument("--store-samples", type=int, default=4096)
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--precision", default="auto")
-    ap.add_argument("--compile", action="store_true")
+    ap = parser(__doc__)
+    ap.add_argument("--preset", default="demo", help="train.preset of the model")
+    ap.add_argument("--steps", type=int, default=30,
+                    help="training steps per run (a metric line every 5)")
+    ap.add_argument("--batch", type=int, default=256, help="global batch size")
+    ap.add_argument("--store-samples", type=int, default=4096,
+                    help="samples in the synthetic store")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda")
+    ap.add_argument("--precision", default="auto", help="train.precision")
+    ap.add_argument("--compile", action="store_true", help="torch.compile the model")
+    ap.add_argument("--single-threads", type=int, nargs="*", default=[1, 2],
+                    help="thread counts of the 1-process runs (CPU; none: only the "
+                         "distributed run)")
     ap.add_argument("--nproc", type=int, default=2, help="ranks of the distributed run")
     ap.add_argument("--rounds", type=int, default=2, help="interleaved rounds of the runs")
     ap.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
@@ -118,7 +125,7 @@ def main() -> None:
                   str(args.batch), "--device", args.device, "--precision", args.precision,
                   *(["--compile"] if args.compile else []), "--worker", str(store), str(out)]
         me = [sys.executable, str(Path(__file__).resolve())]
-        single = [(1, 1)] if args.device == "cuda" else [(1, 1), (1, 2)]
+        single = [(1, 1)] if args.device == "cuda" else [(1, t) for t in args.single_threads]
         configs = single + [(args.nproc, 1)]
         got: dict[tuple[int, int], list[float]] = {c: [] for c in configs}
         for r in range(args.rounds):      # interleaved, alternating order: load drifts

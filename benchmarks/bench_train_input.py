@@ -6,7 +6,7 @@ and streamed, against what one accelerator consumes.
 
 The store is synthetic with the features stage's layout (benchmarks/_model_inputs.py: 64
 polylines x 10 points x 17 channels, 16 agents, Blosc zstd-5 + shuffle, map chunks of 64
-samples), or `--store DIR` (an existing samples.zarr/<split> group). Batches of 256 over
+samples), or `--store DIR` (an existing samples.zarr/<split> group). Batches of 256 (`--batch`) over
 `--epochs` epochs from a fresh reader (a streamed epoch decompresses every map chunk once).
 
 Paths:
@@ -42,7 +42,6 @@ each process must deliver that many samples/s to keep its GPU busy.
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import sys
@@ -55,6 +54,7 @@ import torch
 import zarr
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _cli import parser  # noqa: E402
 from _model_inputs import BATCH, synthetic_arrays, write_store  # noqa: E402
 
 from models.config import preset  # noqa: E402
@@ -62,8 +62,8 @@ from models.data import BatchOrder, MapReader, batch_arrays, load_split_data  # 
 from models.inputs import scene_batch  # noqa: E402
 
 
-def legacy_epochs(data, cfg, epochs: int) -> list[float]:
-    order = BatchOrder(data, BATCH, seed=0)
+def legacy_epochs(data, cfg, epochs: int, batch_size: int) -> list[float]:
+    order = BatchOrder(data, batch_size, seed=0)
     reader = MapReader(data)
     times = []
     for step in range(epochs * order.steps_per_epoch):
@@ -76,13 +76,13 @@ def legacy_epochs(data, cfg, epochs: int) -> list[float]:
 
 
 def current_epochs(data, cfg, epochs: int, device: torch.device, depth: int,
-                   compute_s: float = 0.0) -> list[float]:
+                   compute_s: float = 0.0, batch_size: int = BATCH) -> list[float]:
     """Seconds per step of a loop that takes each batch (to `device`) and then "computes" for
     `compute_s` (a sleep: the GIL released, as while a GPU runs the step)."""
     from models.data import InputPipeline
     from models.prefetch import Prefetcher
 
-    order = BatchOrder(data, BATCH, seed=0)
+    order = BatchOrder(data, batch_size, seed=0)
     pipeline = InputPipeline(data, order, cfg, rank=0, world_size=1,
                              pin_memory=device.type == "cuda")
     steps = epochs * order.steps_per_epoch
@@ -109,31 +109,37 @@ def decompress_rate(group: zarr.Group, p: int) -> float:
     return int(m.shape[0]) / (time.perf_counter() - t0)
 
 
-def flops_per_sample(cfg, arrays: dict[str, np.ndarray], z: np.ndarray) -> float:
+def flops_per_sample(cfg, arrays: dict[str, np.ndarray], z: np.ndarray, batch_size: int
+                     ) -> float:
     from torch.utils.flop_counter import FlopCounterMode
 
     from models.networks import LatentDiffusion
     torch.manual_seed(0)
     model = LatentDiffusion(cfg)
-    batch = scene_batch(arrays, slice(0, BATCH), cfg.goal, cfg.num_map_polylines)
-    z0 = torch.from_numpy(z[:BATCH])
+    batch = scene_batch(arrays, slice(0, batch_size), cfg.goal, cfg.num_map_polylines)
+    z0 = torch.from_numpy(z[:batch_size])
     with FlopCounterMode(display=False) as counter:
         model.loss(batch, z0).backward()
-    return counter.get_total_flops() / BATCH
+    return counter.get_total_flops() / batch_size
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--store-samples", type=int, default=8192)
-    ap.add_argument("--store", type=Path, default=None)
-    ap.add_argument("--epochs", type=int, default=1)
+    ap = parser(__doc__)
+    ap.add_argument("--store-samples", type=int, default=8192,
+                    help="samples in the synthetic store")
+    ap.add_argument("--store", type=Path, default=None,
+                    help="an existing samples.zarr/<split> group instead")
+    ap.add_argument("--batch", type=int, default=BATCH, help="batch size")
+    ap.add_argument("--epochs", type=int, default=1, help="epochs per run")
     ap.add_argument("--repeats", type=int, default=3, help="runs per path; medians reported")
-    ap.add_argument("--path", choices=("current", "legacy"), default="current")
-    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--path", choices=("current", "legacy"), default="current",
+                    help="input path measured (see above)")
+    ap.add_argument("--device", default="cpu", help="where the batches go (cpu, cuda)")
     ap.add_argument("--depth", type=int, default=4, help="prefetch depth (current path)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads and Blosc decompression threads")
-    ap.add_argument("--accel-tflops", type=float, default=100.0)
+    ap.add_argument("--accel-tflops", type=float, default=100.0,
+                    help="assumed sustained accelerator TFLOP/s (see above)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -153,9 +159,9 @@ def main() -> None:
         group = zarr.open_group(str(store), mode="r")
         n = len(arrays["future"])
         z = np.clip(np.random.default_rng(0).normal(0, 0.3, (n, 16)), -1, 1).astype(np.float32)
-        fps = flops_per_sample(paper, arrays, z)
+        fps = flops_per_sample(paper, arrays, z, args.batch)
         need = args.accel_tflops * 1e12 / fps
-        step_s = BATCH / need          # what the accelerator takes per batch
+        step_s = args.batch / need          # what the accelerator takes per batch
         rows = []
         kinds = [("map in memory", 64 << 30, None), ("map streamed", 0, None)]
         if args.path == "current":
@@ -167,8 +173,8 @@ def main() -> None:
             runs: dict[str, list[float]] = {}
             for _ in range(args.repeats):
                 if args.path == "legacy":
-                    t = legacy_epochs(data, paper, args.epochs)
-                    runs.setdefault(f"legacy, {label}", []).append(BATCH * len(t) / sum(t))
+                    t = legacy_epochs(data, paper, args.epochs, args.batch)
+                    runs.setdefault(f"legacy, {label}", []).append(args.batch * len(t) / sum(t))
                     continue
                 for name, depth, compute in (
                         (f"current, {label}, no thread", 0, 0.0),
@@ -176,8 +182,9 @@ def main() -> None:
                          0, step_s),
                         (f"current, {label}, + {1e3 * step_s:.1f} ms compute, prefetch "
                          f"{args.depth}", args.depth, step_s)):
-                    t = current_epochs(data, paper, args.epochs, device, depth, compute)
-                    runs.setdefault(name, []).append(BATCH * len(t) / sum(t))
+                    t = current_epochs(data, paper, args.epochs, device, depth, compute,
+                                       args.batch)
+                    runs.setdefault(name, []).append(args.batch * len(t) / sum(t))
             rows += [(k, statistics.median(v), v) for k, v in runs.items()]
         raw = decompress_rate(group, paper.num_map_polylines or 64)
     print(f"store: {n:,} samples; map decompression alone: {raw:,.0f} samples/s\n")

@@ -3,9 +3,10 @@
     python benchmarks/bench_transformer.py [--threads 2] [--repeats 5]
 
 1. The StateEncoder's transformer (2 layers, d_model 256, 8 heads, feed-forward 1024,
-   dropout 0.1, pre-norm, GELU) on a batch of 256 scenes x 83 tokens (23 padded), forward +
-   backward in training mode: `nn.TransformerEncoder` vs `models.transformer.TransformerEncoder`
-   (fast dropout), and ours under bfloat16 autocast; forward in eval mode.
+   dropout 0.1, pre-norm, GELU) on a batch of 256 scenes x 83 tokens, 23 of them padding
+   (`--scenes`, `--tokens`, `--padded`), forward + backward in training mode:
+   `nn.TransformerEncoder` vs `models.transformer.TransformerEncoder` (fast dropout), and ours
+   under bfloat16 autocast; forward in eval mode.
 2. Mish on (20, 512) and (1280, 512) float32, one thread: `F.mish` vs x * tanh(softplus(x))
    (the denoiser's sampling path).
 Medians over `--repeats`; prints a table.
@@ -13,7 +14,6 @@ Medians over `--repeats`; prints a table.
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 from collections.abc import Callable
@@ -23,6 +23,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.transformer import TransformerEncoder
+
+from _cli import parser
 
 
 def _median_ms(fn: Callable[[], object], repeats: int) -> float:
@@ -35,11 +37,12 @@ def _median_ms(fn: Callable[[], object], repeats: int) -> float:
     return 1e3 * statistics.median(times)
 
 
-def transformer_rows(repeats: int) -> list[tuple[str, float]]:
+def transformer_rows(repeats: int, scenes: int = 256, tokens: int = 83, padded: int = 23
+                     ) -> list[tuple[str, float]]:
     torch.manual_seed(0)
-    x = torch.randn(256, 83, 256)
-    pad = torch.zeros(256, 83, dtype=torch.bool)
-    pad[:, 60:] = True
+    x = torch.randn(scenes, tokens, 256)
+    pad = torch.zeros(scenes, tokens, dtype=torch.bool)
+    pad[:, tokens - padded:] = True
     layer = nn.TransformerEncoderLayer(256, 8, 1024, 0.1, activation="gelu", batch_first=True,
                                        norm_first=True)
     ref = nn.TransformerEncoder(layer, 2, norm=nn.LayerNorm(256), enable_nested_tensor=False)
@@ -79,15 +82,19 @@ def mish_rows(repeats: int) -> list[tuple[str, float]]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap = parser(__doc__)
+    ap.add_argument("--threads", type=int, default=2, help="torch threads of section 1")
+    ap.add_argument("--repeats", type=int, default=5, help="timed runs per row (median)")
+    ap.add_argument("--scenes", type=int, default=256, help="batch of section 1")
+    ap.add_argument("--tokens", type=int, default=83, help="tokens per scene")
+    ap.add_argument("--padded", type=int, default=23, help="of which padding")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"# bench_transformer: torch {torch.__version__}, {args.threads} threads "
           f"(Mish: 1 thread), medians of {args.repeats}\n")
     print("| what | ms |\n|---|---:|")
-    for name, ms in transformer_rows(args.repeats) + mish_rows(args.repeats):
+    rows = transformer_rows(args.repeats, args.scenes, args.tokens, args.padded)
+    for name, ms in rows + mish_rows(args.repeats):
         print(f"| {name} | {ms:.3f} |")
 
 

@@ -15,7 +15,6 @@ named by --sampler-model. Prints markdown tables and writes them as JSON to --ou
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import time
@@ -31,6 +30,8 @@ from pipelines.artifacts import ArtifactStore
 from pipelines.config import load_config
 from pipelines.stages import train as train_stage
 from pipelines.stages.base import RunContext
+
+from _cli import parser
 from pipelines.stages.evaluate import load_scored_split
 
 # name -> [train] overrides. "demo_paper" is the paper's method at the demo's size; each
@@ -114,16 +115,18 @@ def _table(title: str, rows: list[dict]) -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--artifacts", type=Path, default=Path("demo_out/artifacts"))
+    ap = parser(__doc__)
+    ap.add_argument("--artifacts", type=Path, default=Path("demo_out/artifacts"),
+                    help="artifact store of a chain with training, validation and heldout")
     ap.add_argument("--steps", type=int, default=3000, help="training steps of a 1x row")
     ap.add_argument("--only", nargs="*", help="model rows to run (default: all)")
     ap.add_argument("--sampler-model", default="demo", help="model row of the sampler rows")
     ap.add_argument("--samplers", nargs="*", help="sampler rows to run (default: all)")
     ap.add_argument("--samples", type=int, default=0, help="first N samples per split (0: all)")
-    ap.add_argument("--k", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=Path("study.json"))
+    ap.add_argument("--k", type=int, default=20, help="samples per scene K")
+    ap.add_argument("--seed", type=int, default=0, help="sampling seed")
+    ap.add_argument("--out", type=Path, default=Path("study.json"),
+                    help="the tables as JSON")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     ctx = RunContext(store=ArtifactStore(args.artifacts), config=load_config(None, []))
