@@ -11,9 +11,9 @@ byte-identical, so models trained on a schema-1 store of the same shards (for in
 demo store of an earlier checkout) score exactly as models trained on the new one would.
 The sampler settings are the evaluate stage's defaults (DDIM, eta 0, clipped, initial-noise
 scale 0.8, seed 0, batches of 64 scenes). Prints a markdown table (share of the K plans that
-collide / leave the road / are uncomfortable, the same for the best-minADE plan, the share
-of plan steps the map could not judge, minADE) and the samples with an agent within 10 m of
-the logged path; --out writes them as JSON.
+collide / leave the road / do either / are uncomfortable, the same for the best-minADE plan,
+the share of plan steps the map could not judge, minADE) and the samples with an agent
+within 10 m of the logged path; --out writes them as JSON.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ from pipelines.config import load_config
 from _cli import parser
 
 COLUMNS = ("collision_rate", "collision_best", "offroad_rate", "offroad_best",
+           "collision_or_offroad_rate", "collision_or_offroad_best",
            "uncomfortable_rate", "uncomfortable_best", "offroad_unknown", "min_ade")
 
 
@@ -100,7 +101,8 @@ def main() -> None:
         rows[name]["wall_s"] = time.perf_counter() - t0
         near = int(np.nansum(m["agent_near_path"]))
     heads = ("method", "collision", "best collides", "off-road", "best off-road",
-             "uncomfortable", "best uncomfortable", "steps off the map", "minADE (m)")
+             "collision or off-road", "best collides or off-road", "uncomfortable",
+             "best uncomfortable", "steps off the map", "minADE (m)")
     print(f"{features.name}/{args.split}: {n} samples, K = {args.k}, DDIM N = {args.num_steps}")
     print("| " + " | ".join(heads) + " |\n|" + "---|" * len(heads))
     for name, r in rows.items():

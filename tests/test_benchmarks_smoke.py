@@ -148,8 +148,8 @@ CASES: dict[str, Case] = {          # "SCRIPT" or "SCRIPT (what)": a case of SCR
         ("--features", "{features}", "--models", "{art}/train", "--k", "2", "--num-steps", "2",
          "--samples", "4", "--out", "{tmp}/safety.json"),
         ((r"^\| method \| collision \| best collides \| off-road \|", 1),
-         (row("(ground truth|constant velocity)", 8), 2),
-         (row(r"(BC-MLP \(route\)|diffusion \((route|endpoint)\)) \[\w+\]", 8), 3),
+         (row("(ground truth|constant velocity)", 10), 2),
+         (row(r"(BC-MLP \(route\)|diffusion \((route|endpoint)\)) \[\w+\]", 10), 3),
          (r"^\d+ of 4 samples have an agent within 10 m", 1)),
         files=("{tmp}/safety.json",), chain=True),
     "study_planner.py": Case(
