@@ -27,7 +27,8 @@ from models.evaluation import EVAL_ARRAYS, SAFETY_ARRAYS, diffusion_predict, eva
 from models.figures import plot_fanout, plot_guidance_tradeoff
 from models.planner import Planner
 from pipelines.config import load_config
-from pipelines.stages.evaluate import guidance_config, guidance_rows, guidance_table
+from pipelines.evaluation.runs import guidance_config
+from pipelines.evaluation.tables import guidance_rows, guidance_table
 
 
 def main() -> None:

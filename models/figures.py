@@ -83,38 +83,56 @@ def _draw_agents(ax, agents: np.ndarray, valid: np.ndarray) -> None:
             ax.arrow(x, y, vx, vy, color="tab:purple", width=0.05, head_width=0.6, zorder=2)
 
 
-def plot_guidance_tradeoff(rows: Sequence[Mapping[str, float | None]], chosen: float,
+def plot_guidance_tradeoff(rows: Sequence[Mapping[str, float | None]]
+                           | Mapping[str, Sequence[Mapping[str, float | None]]], chosen: float,
                            out: Path) -> Path:
     """rows: one per guidance weight w ("guidance"), with collision_rate, offroad_rate,
-    unsafe, uncomfortable_rate (shares of the plans), min_ade and time_ratio; two panels:
-    the rates and minADE against w, and the time against the unguided sampler."""
+    unsafe (collision or off-road), uncomfortable_rate (shares of the plans), min_ade and
+    time_ratio; or {cost mix: such rows}. One panel per mix (the rates and minADE against
+    w), then the time against the unguided sampler (a line per mix)."""
     plt = _plt()
-    w = [r["guidance"] for r in rows]
-
-    def col(name: str) -> list[float]:
-        return [np.nan if r.get(name) is None else float(r[name]) for r in rows]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
-    for name, label in (("collision_rate", "collision"), ("offroad_rate", "off-road"),
-                        ("unsafe", "collision + off-road"),
-                        ("uncomfortable_rate", "uncomfortable")):
-        a.plot(w, col(name), "o-", label=label)
-    a.set_xlabel("guidance weight w")
-    a.set_ylabel("share of the plans")
-    a.axvline(chosen, color="0.6", ls=":", lw=1)
-    ade = a.twinx()
-    ade.plot(w, col("min_ade"), "ks--", label="minADE")
-    ade.set_ylabel("minADE (m)")
-    lines = a.get_legend_handles_labels()
-    more = ade.get_legend_handles_labels()
-    a.legend(lines[0] + more[0], lines[1] + more[1], fontsize=7, loc="best")
-    b.plot(w, col("time_ratio"), "o-", color="tab:orange")
+    curves = dict(rows) if isinstance(rows, Mapping) else {"": rows}
+    fig, axes = plt.subplots(1, len(curves) + 1, figsize=(5 * (len(curves) + 1), 3.8),
+                             squeeze=False)
+    for a, (mix, mrows) in zip(axes[0], curves.items()):
+        _tradeoff_panel(a, mrows, chosen, mix)
+    b = axes[0, -1]
+    for mix, mrows in curves.items():
+        b.plot([r["guidance"] for r in mrows], _column(mrows, "time_ratio"), "o-",
+               label=mix or None)
     b.axhline(3.0, color="0.6", ls=":", lw=1)
     b.set_xlabel("guidance weight w")
     b.set_ylabel("time per scene / unguided")
+    if len(curves) > 1:
+        b.legend(fontsize=7, loc="best")
     fig.tight_layout()
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
+
+
+def _column(rows: Sequence[Mapping[str, float | None]], name: str) -> list[float]:
+    return [np.nan if r.get(name) is None else float(r[name]) for r in rows]
+
+
+def _tradeoff_panel(a, rows: Sequence[Mapping[str, float | None]], chosen: float,
+                    title: str) -> None:
+    w = [r["guidance"] for r in rows]
+    for name, label in (("collision_rate", "collision"), ("offroad_rate", "off-road"),
+                        ("unsafe", "collision or off-road"),
+                        ("uncomfortable_rate", "uncomfortable")):
+        a.plot(w, _column(rows, name), "o-", label=label)
+    a.set_xlabel("guidance weight w")
+    a.set_ylabel("share of the plans")
+    a.axvline(chosen, color="0.6", ls=":", lw=1)
+    if title:
+        a.set_title(title, fontsize=8)
+    ade = a.twinx()
+    ade.plot(w, _column(rows, "min_ade"), "ks--", label="minADE")
+    ade.set_ylabel("minADE (m)")
+    lines = a.get_legend_handles_labels()
+    more = ade.get_legend_handles_labels()
+    a.legend(lines[0] + more[0], lines[1] + more[1], fontsize=7, loc="best")
 
 
 def plot_sweep(steps: Sequence[int], min_ade: Sequence[float], min_fde: Sequence[float],

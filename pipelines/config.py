@@ -103,6 +103,7 @@ CONSTRAINTS: dict[str, dict[str, Any]] = {
     "evaluate.batch_scenes": {"min": 1},
     "evaluate.max_samples": {"min": 0},
     "evaluate.fanout_scenes": {"min": 0},
+    "evaluate.guidance_mixes": {"choices": ("all", "no_oracle"), "min_len": 1},
 }
 
 # Keys that were renamed: using the old name is an error that names the new one.

@@ -17,11 +17,12 @@ from pathlib import Path
 from models.config import DEMO_STEPS
 from pipelines.artifacts import ArtifactStore
 from pipelines.config import load_config
+from pipelines.evaluation.tables import (experiment_tables, guidance_headline, guidance_tables,
+                                         safety_line)
 from pipelines.execution import Execution, shared_clients
 from pipelines.plots import plot_store_samples
 from pipelines.stages import STAGES
 from pipelines.stages import train as train_stage
-from pipelines.stages.evaluate import experiment_tables, guidance_table, safety_line
 from pipelines.stages.base import RunContext
 from womd_curation.sources import HELDOUT_SPLIT
 from womd_curation.synthetic import SyntheticConfig, generate_shards
@@ -91,12 +92,15 @@ def _summary(ctx: RunContext, manifests: dict, figures: list[Path]) -> list[str]
                      f"{e.counts['runs']} runs; per-sample results {root / 'results.parquet'}")
         lines += ["          figures: " + ", ".join(str(root / f) for f in e.counts["figures"])]
         summary = json.loads((root / "summary.json").read_text())  # K = 6 rows: tables.md
-        lines.append(safety_line(summary["experiments"], summary["runs"], e.config["k"]))
-        lines += ["", experiment_tables(summary["experiments"], summary["runs"],
-                                        [e.config["k"]])]
-        if "guidance" in summary["experiments"]:
-            lines += ["", guidance_table(summary["experiments"]["guidance"], summary["runs"],
-                                         e.config["k"], e.config["guidance_chosen"])]
+        runs, k = summary["runs"], e.config["k"]
+        lines.append(safety_line(summary["experiments"], runs, k))
+        guided = summary["experiments"].get("guidance")
+        if guided:
+            lines.append(guidance_headline(guided, runs, k, e.config["guidance_chosen"]))
+        lines += ["", experiment_tables(summary["experiments"], runs, [k])]
+        if guided:
+            lines += ["", guidance_tables(guided, runs, k, e.config["guidance_chosen"],
+                                          headline=False)]
     return lines
 
 

@@ -18,6 +18,12 @@ def test_demo_runs_every_stage_and_summarises(tmp_path, capsys):
     safety = [x for x in out.splitlines() if x.startswith("safety    ")]
     assert len(safety) == 1 and "ground_truth " in safety[0] and "diffusion " in safety[0]
     assert "within 10 m of the logged path" in safety[0]
+    assert "collision/off-road/collision or off-road/uncomfortable share" in safety[0]
+    headline = [x for x in out.splitlines() if x.startswith("guidance  ")]
+    assert len(headline) == 1 and headline[0].startswith(
+        "guidance  no oracle input (collision, off-road, comfort), K = 20: at w = 4 collision "
+        "or off-road ")
+    assert "## guidance, all costs" in out and "## guidance, no oracle input" in out
     for figure in ("fanout.png", "sampler_sweep.png", "error_by_maneuver.png", "loss_curve.png"):
         assert figure in out
     # a second run is all cache hits

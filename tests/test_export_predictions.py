@@ -28,7 +28,8 @@ official_scenario = pytest.importorskip(
 REPO = Path(__file__).resolve().parents[1]
 TRAIN = ["--set", "train.preset=demo", "--set", "train.steps=8",
          "--set", "train.checkpoint_every=4", "--no-progress"]
-EVAL = ["--set", "train.preset=demo", "--set", "evaluate.experiment=main",
+EVAL = ["--set", "train.preset=demo", "--set", "train.steps=8",  # the models TRAIN trains
+        "--set", "evaluate.experiment=main",
         "--set", "evaluate.num_steps=4", "--set", "evaluate.batch_scenes=5", "--no-progress"]
 
 

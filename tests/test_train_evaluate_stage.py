@@ -4,6 +4,7 @@ metrics in metres against the stored ground truth, and one-line errors."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -22,6 +23,8 @@ from womd_curation.synthetic import SyntheticConfig, generate_shards
 
 TRAIN = ["--set", "train.preset=demo", "--set", "train.steps=12",
          "--set", "train.checkpoint_every=4", "--no-progress"]
+MATCH = ["--set", "train.preset=demo", "--set", "train.steps=12"]
+"""The [train] values evaluate needs to find the models TRAIN trained."""
 
 
 def _run(*args: str | Path) -> int:
@@ -119,7 +122,7 @@ def test_killed_training_resumes_to_the_same_curve(data, monkeypatch, capsys):
 
 
 def test_evaluate_scores_in_metres_against_the_stored_future(trained, capsys):
-    assert _run("run", "evaluate", "--artifacts", trained, "--set", "train.preset=demo",
+    assert _run("run", "evaluate", "--artifacts", trained, *MATCH,
                 "--set", "evaluate.sweep_steps=[2, 5]", "--set", "evaluate.num_steps=5",
                 "--no-progress") == 0
     (d,) = _only(trained, "evaluate")
@@ -164,7 +167,7 @@ def test_evaluate_scores_in_metres_against_the_stored_future(trained, capsys):
     lineage = [line.strip() for line in capsys.readouterr().out.splitlines() if "<-" in line]
     for t in _only(trained, "train"):
         assert f"<- train@{t.name}" in lineage       # every model evaluated is in its lineage
-    assert _run("run", "evaluate", "--artifacts", trained, "--set", "train.preset=demo",
+    assert _run("run", "evaluate", "--artifacts", trained, *MATCH,
                 "--set", "evaluate.sweep_steps=[2, 5]", "--set", "evaluate.num_steps=5") == 0
     assert "cache hit" in capsys.readouterr().out
 
@@ -180,7 +183,7 @@ def test_evaluate_on_an_old_store_says_the_safety_columns_need_a_rebuild(trained
     # It still trains (training reads the model inputs only) ...
     assert _run("run", "train", "--artifacts", art, *TRAIN, "--set", "train.seed=1") == 0
     capsys.readouterr()
-    assert _run("run", "evaluate", "--artifacts", art, "--set", "train.preset=demo",
+    assert _run("run", "evaluate", "--artifacts", art, *MATCH,
                 "--set", "evaluate.experiment=main", "--set", "evaluate.num_steps=2",
                 "--set", "evaluate.max_samples=4", "--no-progress") == 0
     # ... and evaluate says, in one line, what the safety columns need.
@@ -194,11 +197,12 @@ def test_evaluate_on_an_old_store_says_the_safety_columns_need_a_rebuild(trained
 
 def test_evaluate_guidance_experiment(trained, tmp_path):
     """experiment=guidance: the route model unguided (the main table's run, the same
-    numbers) and at each weight; the trade-off table and figures; a chosen weight that is
-    not a scored one is a config error."""
+    numbers) and at each weight with every cost and with the no-oracle costs (no route
+    cost: other plans); a table per mix, the headline from the no-oracle mix; the figures;
+    a chosen weight that is not a scored one is a config error."""
     art = tmp_path / "art"
     shutil.copytree(trained, art, ignore=shutil.ignore_patterns("evaluate"))
-    common = ["--artifacts", art, "--set", "train.preset=demo", "--set", "evaluate.num_steps=5",
+    common = ["--artifacts", art, *MATCH, "--set", "evaluate.num_steps=5",
               "--set", "evaluate.k=4", "--set", "evaluate.k_womd=2", "--no-progress"]
     assert _run("run", "evaluate", *common, "--set", "evaluate.experiment=guidance",
                 "--set", "evaluate.guidance_weights=[0, 2]", "--set",
@@ -208,26 +212,132 @@ def test_evaluate_guidance_experiment(trained, tmp_path):
     guided_dir, main_dir = sorted(_only(art, "evaluate"), key=lambda p: _manifest(p)["created"])
     m = _manifest(guided_dir)
     assert {"guidance_tradeoff.png", "fanout_guidance.png"} <= set(m["files"])
-    assert m["counts"]["runs"] == 2
-    assert "## guidance" in (guided_dir / "tables.md").read_text()
+    assert m["counts"]["runs"] == 3
+    tables = (guided_dir / "tables.md").read_text()
+    assert "## guidance, all costs (the route cost reads the oracle goal)" in tables
+    assert "## guidance, no oracle input (collision, off-road, comfort)" in tables
+    assert "guidance  no oracle input (collision, off-road, comfort), K = 4: at w = 2 " \
+        "collision or off-road" in tables
     results = pl.read_parquet(guided_dir / "results.parquet").filter(pl.col("k") == 4)
+    assert results.group_by("guidance", "guidance_costs").len().sort("guidance", "guidance_costs"
+                                                                    ).rows() == [
+        (0.0, "none", results.height // 3), (2.0, "all", results.height // 3),
+        (2.0, "no_oracle", results.height // 3)]
     unguided = results.filter(pl.col("guidance") == 0.0)
     main_route = pl.read_parquet(main_dir / "results.parquet").filter(
         (pl.col("k") == 4) & (pl.col("method") == "diffusion"))
     np.testing.assert_array_equal(unguided["min_ade"].to_numpy(),
                                   main_route["min_ade"].to_numpy())
-    guided = results.filter(pl.col("guidance") == 2.0)
-    assert not np.array_equal(guided["min_ade"].to_numpy(), unguided["min_ade"].to_numpy())
+    ade = {c: results.filter((pl.col("guidance") == 2.0) & (pl.col("guidance_costs") == c))[
+        "min_ade"].to_numpy() for c in ("all", "no_oracle")}
+    assert not np.array_equal(ade["all"], unguided["min_ade"].to_numpy())
+    assert not np.array_equal(ade["all"], ade["no_oracle"])
+    c, o, either = (results[n].to_numpy() for n in ("collision_rate", "offroad_rate",
+                                                     "collision_or_offroad_rate"))
+    assert (either >= np.maximum(c, o)).all() and (either <= c + o + 1e-12).all()
     assert _run("run", "evaluate", *common, "--set", "evaluate.experiment=guidance",
                 "--set", "evaluate.guidance_chosen=3") == 2
+    assert _run("run", "evaluate", *common, "--set", "evaluate.guidance_mixes=[]") == 2
+
+
+def test_evaluate_guidance_on_a_selection(trained, tmp_path, monkeypatch):
+    """evaluate.selection with the guidance experiment: the fan-out panels are the selected
+    samples at their positions in the scored arrays (the titles name them), not the split's
+    samples of those sample indices."""
+    from pipelines import selection
+    from pipelines.artifacts import ArtifactStore
+    from pipelines.evaluation import figures
+
+    art = tmp_path / "art"
+    shutil.copytree(trained, art, ignore=shutil.ignore_patterns("evaluate"))
+    store = ArtifactStore(art)
+    sel, _ = selection.select_where(store, store.latest("features"),
+                                    "split = 'validation' AND sample_index % 2 = 1")
+    drawn: list[list[str]] = []
+    plot = figures.plot_fanout
+
+    def recording(scenes, panels, samples, titles, out, agents=False):
+        drawn.append(list(titles))
+        return plot(scenes, panels, samples, titles, out, agents)
+
+    monkeypatch.setattr(figures, "plot_fanout", recording)
+    assert _run("run", "evaluate", "--artifacts", art, *MATCH, "--set",
+                "evaluate.experiment=guidance", "--set", f"evaluate.selection={sel.ref}",
+                "--set", "evaluate.guidance_weights=[0, 2]", "--set",
+                "evaluate.guidance_chosen=2", "--set", "evaluate.num_steps=2", "--set",
+                "evaluate.k=2", "--set", "evaluate.k_womd=1", "--no-progress") == 0
+    (d,) = _only(art, "evaluate")
+    assert "fanout_guidance.png" in _manifest(d)["files"]
+    results = pl.read_parquet(d / "results.parquet")
+    assert (results["sample_index"] % 2 == 1).all()
+    scored = results.filter((pl.col("k") == 2) & (pl.col("guidance") == 0)).sort("sample_index")
+    titles = [f"{r['sample_id']} ({r['maneuver']})" for r in scored.iter_rows(named=True)]
+    (shown,) = drawn
+    assert len(shown) == 3 and set(shown) <= set(titles)
+
+
+def _train_route(art: Path, *sets: str) -> str:
+    before = {p.name for p in _only(art, "train")}
+    assert _run("run", "train", "--artifacts", art, *TRAIN, *[x for s in sets
+                                                             for x in ("--set", s)]) == 0
+    (new,) = {p.name for p in _only(art, "train")} - before
+    return new
+
+
+def test_evaluate_scores_the_model_of_the_train_configuration(trained, tmp_path, capsys):
+    """Two route models with different [train] configs: evaluate scores the one whose config
+    is the [train] section's, whichever trained last; none matching, or two differing only
+    where the model is not defined (the device), is a one-line error naming the candidates
+    and what differs; evaluate.models or --from train@FP names a model."""
+    art = tmp_path / "art"
+    shutil.copytree(trained, art, ignore=shutil.ignore_patterns("evaluate"))
+    twelve = next(p.name for p in _only(art, "train")
+                  if _manifest(p)["config"]["model"]["goal"] == "route"
+                  and _manifest(p)["config"]["model"]["model"] == "diffusion")
+    six = _train_route(art, "train.steps=6")           # the newest route model
+    quick = ["--artifacts", art, "--set", "train.preset=demo", "--set",
+             "evaluate.experiment=sweep", "--set", "evaluate.sweep_steps=[2]", "--set",
+             "evaluate.k=2", "--set", "evaluate.k_womd=1", "--set", "evaluate.max_samples=4",
+             "--no-progress"]
+
+    def scored(*extra: str) -> str:
+        """The route model of the evaluate artifact built (or found) with `extra`."""
+        capsys.readouterr()
+        assert _run("run", "evaluate", *quick, *extra) == 0
+        (fp,) = re.findall(r"^evaluate@([0-9a-f]+):", capsys.readouterr().out, re.M)
+        return _manifest(art / "evaluate" / fp)["inputs"]["train.diffusion_route"]
+
+    assert scored("--set", "train.steps=12") == twelve
+    assert scored("--set", "train.steps=6") == six
+    assert scored("--set", "train.steps=12", "--set", f"evaluate.models=train@{six[:10]}") \
+        == six
+    assert scored("--set", "train.steps=12", "--from", f"train@{six}") == six
+    capsys.readouterr()
+    assert _run("run", "evaluate", *quick, "--set", "train.steps=7") == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no diffusion_route model on latents@" in err[0]
+    assert f"train@{twelve} (train.steps 12 (want 7)" in err[0]
+    assert f"train@{six} (train.steps 6 (want 7)" in err[0]
+    cpu = _train_route(art, "train.device=cpu")        # the steps-12 model again, on the CPU
+    capsys.readouterr()
+    assert _run("run", "evaluate", *quick, "--set", "train.steps=12") == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "2 diffusion_route models on latents@" in err[0]
+    assert f"train@{cpu} (device cpu (want auto))" in err[0] and f"train@{twelve}" in err[0]
+    assert "evaluate.models" in err[0]
+    assert scored("--set", "train.steps=12", "--set", f"evaluate.models={cpu}") == cpu
+    assert _run("run", "evaluate", *quick, "--set",
+                f"evaluate.models=train@{cpu}, train@ffffff") == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].count("evaluate.models: no committed artifact matches") == 1
 
 
 def test_evaluate_refuses_a_missing_model_and_the_testing_split(data, trained, capsys):
-    assert _run("run", "evaluate", "--artifacts", data / "art", "--set", "train.preset=demo",
+    assert _run("run", "evaluate", "--artifacts", data / "art", *MATCH,
                 "--set", "evaluate.experiment=main") == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "no trained" in err and "pipelines run train" in err
-    assert _run("run", "evaluate", "--artifacts", trained, "--set", "train.preset=demo",
+    assert _run("run", "evaluate", "--artifacts", trained, *MATCH,
                 "--set", "evaluate.split=testing") == 1
     assert "testing" in capsys.readouterr().err
     assert _run("run", "evaluate", "--artifacts", trained, "--set", "evaluate.k_womd=30") == 2
@@ -253,7 +363,7 @@ def test_train_one_line_errors(data, tmp_path, capsys):
 def test_evaluate_with_ddpm_runs_all_timesteps(trained, tmp_path):
     art = tmp_path / "art"
     shutil.copytree(trained, art)
-    assert _run("run", "evaluate", "--artifacts", art, "--set", "train.preset=demo",
+    assert _run("run", "evaluate", "--artifacts", art, *MATCH,
                 "--set", "evaluate.experiment=main", "--set", "evaluate.sampler=ddpm",
                 "--set", "evaluate.max_samples=4", "--no-progress") == 0
     (d,) = [p for p in _only(art, "evaluate")

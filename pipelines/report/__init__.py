@@ -13,7 +13,8 @@ missing stages gives a page that names them.
     path = write_report(ArtifactStore("artifacts"), Path("report"))            # newest chain
     path = write_report(store, Path("report"), "evaluate@94b8")                # behind one
 
-Modules: ``chain`` (which artifacts, how to rebuild each), ``sections`` (one per stage),
+Modules: ``chain`` (which artifacts, how to rebuild each), ``sections`` (one per stage:
+``sections.data``, ``sections.fitting``, ``sections.evaluation`` on ``sections.common``),
 ``lineage`` (the SVG diagram), ``figures`` (matplotlib -> PNG data URIs), ``html``
 (escaping, tables, the page template ``page.html`` / ``page.css`` / ``page.js``).
 """

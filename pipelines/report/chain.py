@@ -161,13 +161,9 @@ def reproduce(store: ArtifactStore, m: Manifest) -> tuple[str, bool]:
         sets = _section_overrides(m.stage, m.config, defaults[m.stage])
     else:
         sets = []
-    if m.stage == "evaluate" and m.config.get("train_preset") == "train":
-        presets = set()
-        for key, fp in refs.items():
-            if key.startswith("train.") and store.exists("train", fp):
-                presets.add(store.load_manifest("train", fp).config.get("preset"))
-        if len(presets) == 1 and (p := presets.pop()) != defaults["train"]["preset"]:
-            sets.append(f"train.preset={p}")
+    if m.stage == "evaluate":  # its models, named (found by the [train] config otherwise)
+        models = [f"train@{fp}" for key, fp in sorted(refs.items()) if key.startswith("train.")]
+        sets += [f"evaluate.models={','.join(models)}"] if models else []
     sets += chosen
     parts += [x for s in sets for x in ("--set", s)]
     try:
@@ -178,7 +174,7 @@ def reproduce(store: ArtifactStore, m: Manifest) -> tuple[str, bool]:
             exact = resolve_config(resolved["train"]) == m.config
         else:
             section = {k: v for k, v in resolved.get(m.stage, {}).items()
-                       if k in m.config or k not in SET_INPUTS}  # evaluate keeps it as an input
+                       if k in m.config or k not in (*SET_INPUTS, "models")}  # inputs
             exact = section == m.config
     except (ConfigError, KeyError, TypeError, ValueError):  # an older artifact's keys
         exact = False
