@@ -86,3 +86,13 @@ def test_the_graph_sees_the_imports_it_checks():
     assert "latent.codec" in graph["latent.torch_codec"]  # an annotation-only import counts
     assert "pipelines.artifacts.store" not in graph["pipelines.artifacts.writer"]
     assert "womd_curation.synthetic.config" in graph["womd_curation.synthetic.writer"]
+
+
+MAX_MODULE_LINES = 450
+
+
+def test_every_module_is_small():
+    """A module holds one concern: at most MAX_MODULE_LINES lines (split it by concern)."""
+    long = sorted(f"{path.relative_to(REPO)}: {n} lines" for path in _modules().values()
+                  if (n := len(path.read_text().splitlines())) > MAX_MODULE_LINES)
+    assert not long
