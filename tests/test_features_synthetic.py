@@ -32,7 +32,8 @@ def test_parked_sdc_vs_queued_sdc(scenes):
     rule tells them apart from the history alone."""
     got = collections.Counter()
     for s, truth in scenes:
-        if truth.is_static and truth.static_kind in ("parked", "queue"):
+        # (the flag needs the current state: an SDC with a gap over it is neither)
+        if truth.is_static and truth.static_kind in ("parked", "queue") and truth.sdc_valid_at_current:
             e = s.sdc_track_index
             flag = parked_flags(s.tracks, np.array([e]), s.current_time_index, CFG,
                                 map_features=s.map_features)[0]

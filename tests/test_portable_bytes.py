@@ -98,8 +98,9 @@ def _pythonpath() -> str:
 
 # ---------------------------------------------------------------- the generator's bytes
 
-DATASETS = {  # the pinned chain's training set (every layout, maneuver and control) and WOMD-size scenes
-    "small": SyntheticConfig(num_scenarios=40, num_shards=2, seed=5),
+DATASETS = {  # the pinned chain's training set and more (every layout, maneuver and control; the
+    # realistic maneuver mix of issue 30 makes waiting at a red light rare) and WOMD-size scenes
+    "small": SyntheticConfig(num_scenarios=60, num_shards=2, seed=5),
     "real": SyntheticConfig(num_scenarios=3, num_shards=1, seed=0, size="real"),
 }
 

@@ -207,6 +207,21 @@ def _sdc_summary(s: pb.Scenario) -> dict:
                 v_min=v[idx].min(), vals=vals, valid=valid)
 
 
+def _road_direction(s: pb.Scenario, p: np.ndarray, heading: float) -> float:
+    """Direction of the lane segment nearest to p that runs along `heading`."""
+    best = (np.inf, heading)
+    for f in s.map_features:
+        if f.HasField("lane"):
+            q = np.array([[a.x, a.y] for a in f.lane.polyline])
+            d = np.diff(q, axis=0)
+            ang = np.arctan2(d[:, 1], d[:, 0])
+            dist = np.hypot(*(q[:-1] - p).T)
+            ok = np.abs(wrap(ang - heading)) < 0.5
+            if ok.any() and dist[ok].min() < best[0]:
+                best = (dist[ok].min(), float(ang[ok][np.argmin(dist[ok])]))
+    return best[1]
+
+
 def test_maneuvers_match_kinematics(sample) -> None:
     seen = set()
     for s, t in sample:
@@ -231,7 +246,7 @@ def test_maneuvers_match_kinematics(sample) -> None:
             if t.layout == "straight":  # the SDC ends about one lane width aside
                 vals, valid = m["vals"], m["valid"]
                 idx = np.flatnonzero(valid)
-                h0 = vals[idx[0], 6]
+                h0 = _road_direction(s, vals[idx[0], :2], vals[idx[0], 6])  # drivers wander
                 d = vals[idx[-1], :2] - vals[idx[0], :2]
                 lat = -d[0] * np.sin(h0) + d[1] * np.cos(h0)
                 assert 2.5 < abs(lat) < 5.0 and np.sign(lat) == (1 if t.lane_change_to == "left" else -1)
@@ -400,3 +415,24 @@ def test_real_size_preset() -> None:
         assert 15 <= np.median(npts) <= 60
         p = np.array([[q.x, q.y] for q in lanes[0].polyline])
         assert 0.45 < np.hypot(*np.diff(p, axis=0).T).mean() < 0.55
+
+
+# ---------------------------------------------------------------- how the world moves (issue 30)
+
+
+def test_moves_like_real_womd() -> None:
+    """The realism statistics of REAL_WOMD_STATS.md on 80 small scenarios (noisy at this
+    size: wide bounds around the 19 real scenarios' p50 / p90). The generator before issue 30
+    wrote exact SDC states (jitter p50 0.001 m), put egos on the centreline (0.000 m), moved
+    a quarter of the complete vehicles and turned them 0.16 rad at the median."""
+    from womd_curation.decode import decode_scenario
+    from womd_curation.realism import MotionStats, scenario_stats, summary
+
+    cfg = SyntheticConfig(num_scenarios=80, seed=2)
+    s = summary(MotionStats.concat([scenario_stats(decode_scenario(
+        generate_scenario(cfg, i)[0].SerializeToString(deterministic=True))) for i in range(80)]))
+    assert 0.32 < s["moving_share"][0] < 0.6  # real 0.42
+    assert 0.006 < s["jitter_rms"][0] < 0.015 and 0.012 < s["jitter_rms"][1] < 0.03  # 0.010 / 0.019
+    assert 0.015 < s["heading_change"][0] < 0.06  # real 0.032
+    assert 3.5 < s["cv_ade"][0] < 9.0 and 9.0 < s["cv_fde"][0] < 26.0  # real 6.1, 16.0
+    assert 0.12 < s["ego_distance"][0] < 0.45 and 0.6 < s["ego_distance"][1] < 2.5  # 0.28 / 1.31

@@ -1,11 +1,12 @@
 """The other agents of a synthetic scenario and the assembled tracks (local frame).
 
 `make_agents` takes the SDC's plan (`.sdc`) and the signal timing it needs, places the
-other agents (vehicles driving lanes and queueing at lights and stop signs, parked cars at the
-curb, pedestrians on sidewalks and crosswalks, cyclists, a few other objects), simulates the
-on-road ones together (`.sim`), and returns per-track arrays with WOMD-like
-validity (tracks appear and disappear; gaps injected into a share of SDC tracks), tracking
-noise, sizes, tracks_to_predict, and the ground truth of the SDC's maneuver.
+other agents (vehicles and cyclists on the lanes: `.traffic`; parked cars at the curb,
+pedestrians on sidewalks and crosswalks, a few other objects), simulates the on-road ones
+together (`.sim`; where in its lane each drives: `.lateral`), and returns per-track arrays
+with WOMD-like validity (tracks appear and disappear; gaps injected into a share of SDC
+tracks), tracking noise (`.noise`), sizes, tracks_to_predict, and the ground truth of the
+SDC's maneuver.
 """
 
 from __future__ import annotations
@@ -16,14 +17,14 @@ import numpy as np
 
 from womd_curation.synthetic import fmath as fm
 from womd_curation.synthetic.geometry import normals
-from womd_curation.synthetic.map import LANE_BIKE, LANE_SURFACE, RoadMap
+from womd_curation.synthetic.lateral import draw_offsets
+from womd_curation.synthetic.map import RoadMap
 from womd_curation.synthetic.noise import add_tracking_noise
-from womd_curation.synthetic.sdc import (
-    MPH, FastRng, brake_gap, choose_maneuver, plan_sdc, random_route, vehicle, vehicle_dims,
-)
+from womd_curation.synthetic.sdc import FastRng, choose_maneuver, plan_sdc, vehicle_dims
 from womd_curation.synthetic.signals import (ARROW_CAUTION, ARROW_GO, ARROW_STOP, CAUTION, GO, STOP,
                                              UNKNOWN, signal_plan)
-from womd_curation.synthetic.sim import CURRENT_INDEX, DT, NUM_STEPS, Mover, follow_paths, simulate
+from womd_curation.synthetic.sim import CURRENT_INDEX, DT, NUM_STEPS, follow_paths, simulate
+from womd_curation.synthetic.traffic import spawn_curb, spawn_cyclists, spawn_traffic
 
 VEHICLE, PEDESTRIAN, CYCLIST, OTHER = 1, 2, 3, 4
 TIMES = np.arange(NUM_STEPS) * DT
@@ -57,81 +58,6 @@ class Tracks:
 # ---------------------------------------------------------------- other agents
 
 
-def _free(reserved: dict[int, list[tuple[float, float]]], lane: int, lo: float, hi: float) -> bool:
-    return all(hi < a or lo > b for a, b in reserved.get(lane, ()))
-
-
-def spawn_traffic(rng: np.random.Generator, rmap: RoadMap, n_max: int, group0: np.ndarray,
-                  reserved: dict[int, list[tuple[float, float]]], density: float) -> list[Mover]:
-    """Vehicles on the road lanes: queues at red lights and stop signs, platoons elsewhere."""
-    lanes = rmap.lanes
-    road = [ln for ln in lanes if ln.kind == "road" and ln.lane_type == LANE_SURFACE]
-    order = rng.permutation(len(road))
-    out: list[Mover] = []
-    for k in order:
-        lane = road[int(k)]
-        if len(out) >= n_max:
-            break
-        vt_lane = lane.speed_mph * MPH * float(rng.uniform(0.8, 1.05))
-        front = lane.length - float(rng.uniform(0.0, 30.0))  # obstacle / previous rear bumper
-        queue = False
-        if lane.incoming and lane.succ:
-            j = lanes[lane.succ[0]]
-            queue = j.stop_sign or (j.group >= 0 and group0[j.group] != GO)
-        n_queue = int(rng.integers(0, 5)) if queue else 0
-        if queue:
-            front = lane.length
-            if n_queue == 0:  # the first one arriving must be able to stop at the line
-                front -= brake_gap(vt_lane, 2.3, 2.5) + float(rng.uniform(10.0, 40.0))
-        while front > 6.0 and len(out) < n_max:
-            standing = n_queue > 0
-            vt = vt_lane * float(rng.uniform(0.92, 1.0))
-            m = vehicle(rng, random_route(rng, lanes, lane.idx), 0.0, 0.0 if standing else vt, vt)
-            m.s0 = front - m.g0 - m.length / 2 if standing else front - m.length / 2
-            if m.s0 - m.length / 2 < 0.5:
-                break
-            if _free(reserved, lane.idx, m.s0 - m.length / 2 - 4.0, m.s0 + m.length / 2 + 4.0):
-                out.append(m)
-            front = m.s0 - m.length / 2
-            if standing:
-                n_queue -= 1
-                if n_queue == 0:
-                    front -= brake_gap(vt, m.b, m.g0) + float(rng.uniform(10.0, 40.0))
-            else:
-                front -= vt * m.tau + m.g0 + float(rng.exponential(density))
-    return out
-
-
-def spawn_cyclists(rng: np.random.Generator, rmap: RoadMap, n: int,
-                   reserved: dict[int, list[tuple[float, float]]], traffic: list[Mover]) -> list[Mover]:
-    """Cyclists on bike lanes, else at the right edge of curb-side lanes (clear of the cars
-    placed there)."""
-    bike = [ln for ln in rmap.lanes if ln.lane_type == LANE_BIKE]
-    curb = [ln for ln in rmap.lanes if ln.kind == "road" and ln.lane_type == LANE_SURFACE
-            and ln.right is None and ln.idx not in reserved]
-    taken: dict[int, list[float]] = {}
-    for m in traffic:
-        taken.setdefault(m.route[0], []).append(m.s0)
-    out = []
-    for _ in range(n):
-        on_bike = bool(bike) and (rng.random() < 0.8 or not curb)
-        if not on_bike and not curb:
-            break
-        lane = bike[int(rng.integers(len(bike)))] if on_bike else curb[int(rng.integers(len(curb)))]
-        s0 = float(rng.uniform(3.0, max(4.0, lane.length - 20.0)))
-        if any(abs(s0 - t) < 12.0 for t in taken.get(lane.idx, ())):
-            continue
-        taken.setdefault(lane.idx, []).append(s0)
-        vt = float(rng.uniform(3.0, 7.0))
-        route = [lane.idx] + [c for c in lane.succ if rmap.lanes[c].turn == "straight"][:1]
-        out.append(Mover(route, s0, vt * float(rng.uniform(0.8, 1.0)), vt, float(rng.uniform(1.6, 1.9)),
-                         float(rng.uniform(0.6, 0.95)), float(rng.uniform(1.6, 1.85)), CYCLIST,
-                         a_max=0.8, b=2.0, tau=1.0, g0=1.5, a_lat=1.5,
-                         lateral=0.0 if on_bike else rmap.lane_width / 2 - 0.55, role="cyclist",
-                         leader_ok=not on_bike))
-    return out
-
-
 def _strip_frame(strip: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Points (k, 2) and unit left normals (k, 2) at arc lengths s along a polyline."""
     cs = np.concatenate(([0.0], np.cumsum(fm.hypot(*np.diff(strip, axis=0).T))))
@@ -142,15 +68,16 @@ def _strip_frame(strip: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 def spawn_parked(rng: np.random.Generator, rmap: RoadMap, n: int,
-                 keep_clear: tuple[int, float, float] | None = None) -> list[dict]:
+                 keep_clear: list[tuple[int, float, float]] = ()) -> list[dict]:
     """Parked vehicles on the parking strips (and in driveways): position, heading, dims."""
     slots = []
     for k, strip in enumerate(rmap.parking):
         length = float(fm.hypot(*np.diff(strip, axis=0).T).sum())
         s = 10.0 + float(rng.uniform(0, 4)) + np.cumsum(rng.uniform(5.8, 7.6, int(length / 5.8) + 1))
         s = s[s < length - 4.0]
-        if keep_clear is not None and keep_clear[0] == k:
-            s = s[(s < keep_clear[1]) | (s > keep_clear[2])]
+        for kk, lo, hi in keep_clear:
+            if kk == k:
+                s = s[(s < lo) | (s > hi)]
         if len(s):
             p, nn = _strip_frame(strip, s)
             slots += [(k, p[i], nn[i]) for i in range(len(s))]
@@ -209,13 +136,16 @@ def pedestrians(rng: np.random.Generator, rmap: RoadMap, n: int, crossable: list
 # ---------------------------------------------------------------- assembly
 
 
-def _validity(rng: np.random.Generator, n: int) -> np.ndarray:
-    """WOMD-like presence of non-SDC tracks (n, 91): appear late, leave early, short dropouts."""
+def _validity(rng: np.random.Generator, full: np.ndarray) -> np.ndarray:
+    """WOMD-like presence of non-SDC tracks (n, 91): appear late, leave early, short dropouts;
+    a share `full` (n,) of them is seen from the first to the last step (but for dropouts)."""
+    n = len(full)
     valid = np.ones((n, NUM_STEPS), dtype=bool)
     r = rng.random(n)
-    first = np.where((r >= 0.38) & (r < 0.58), rng.integers(1, 70, n), 0)
-    last = np.where((r >= 0.58) & (r < 0.86), rng.integers(6, 90, n), NUM_STEPS - 1)
-    both = r >= 0.86
+    late, early = full + 0.33 * (1 - full), full + 0.77 * (1 - full)
+    first = np.where((r >= full) & (r < late), rng.integers(1, 70, n), 0)
+    last = np.where((r >= late) & (r < early), rng.integers(6, 90, n), NUM_STEPS - 1)
+    both = r >= early
     first = np.where(both, rng.integers(1, 40, n), first)
     last = np.where(both, np.minimum(first + rng.integers(6, 60, n), NUM_STEPS - 1), last)
     steps = np.arange(NUM_STEPS)
@@ -285,15 +215,17 @@ def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static
         gstates = np.zeros((0, NUM_STEPS), dtype=np.int64)
     n_bg = max(0, n_tracks - 1 - len(plan.designed))
     n_cyc, n_other = int(rng.binomial(n_bg, 0.03)), int(rng.binomial(n_bg, 0.015))
-    n_move = int(n_bg * rng.uniform(0.28, 0.42))
-    traffic = spawn_traffic(rng, rmap, n_move, gstates[:, 0], plan.reserved, density)
-    cyclists = spawn_cyclists(rng, rmap, n_cyc, plan.reserved, traffic)
+    n_move = int(n_bg * rng.uniform(0.5, 0.65))
+    reserved = {k: list(v) for k, v in plan.reserved.items()}
+    curb, clear = spawn_curb(rng, rmap, n_move // 3, reserved)
+    traffic = curb + spawn_traffic(rng, rmap, n_move - len(curb), gstates[:, 0], reserved, density)
+    cyclists = spawn_cyclists(rng, rmap, n_cyc, reserved, traffic)
     n_park = min(n_bg - len(traffic) - len(cyclists) - n_other,
-                 int(n_bg * rng.uniform(0.25, 0.4)) + n_move - len(traffic))
-    parked = spawn_parked(rng, rmap, n_park, plan.parked_slot)
+                 int(n_bg * rng.uniform(0.2, 0.3)) + n_move - len(traffic))
+    parked = spawn_parked(rng, rmap, n_park, clear + ([plan.parked_slot] if plan.parked_slot else []))
     n_ped = max(0, n_bg - len(traffic) - len(cyclists) - len(parked) - n_other)
     movers = [plan.mover] + plan.designed + traffic + cyclists
-    sim = simulate(movers, rmap, gstates)
+    sim = simulate(movers, rmap, gstates, draw_offsets(rng, [m.role for m in movers]))
     n_mov = len(movers)
 
     # pedestrians: crossing where no SDC path and (at lights) no green runs over the crosswalk
@@ -347,7 +279,9 @@ def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static
     # presence (designed agents stay fully visible) and tracking noise (`.noise`)
     bg = np.ones(n, dtype=bool)
     bg[: 1 + len(plan.designed)] = False
-    valid[bg] &= _validity(rng, int(bg.sum()))
+    full = np.full(n, 0.38)
+    full[1 + len(plan.designed):n_mov] = 0.7  # traffic: leaving the map already ends tracks
+    valid[bg] &= _validity(rng, full[bg])
     on_map = sim.s <= sim.map_len[:, None] + 5.0
     valid[1:n_mov] &= on_map[1:]
     sdc_valid = valid[0]
@@ -362,19 +296,22 @@ def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static
                                        0.015 * rng.standard_normal((n, 3, 1))
                                        + 0.01 * rng.standard_normal((n, 3, NUM_STEPS)))
 
-    # tracks_to_predict: mostly moving vehicles valid now and for most of the future
+    # tracks_to_predict: mostly moving vehicles valid now and over (most of) the future
     fut = valid[:, CURRENT_INDEX + 1:].mean(axis=1)
     disp = fm.hypot(x[:, -1] - x[:, 0], y[:, -1] - y[:, 0])
     ok = valid[:, CURRENT_INDEX] & (fut >= 0.6) & (otype != OTHER)
     ok[0] = False
-    moving = np.flatnonzero(ok & (disp > 2.0) & (otype == VEHICLE))
-    others = np.flatnonzero(ok & ~((disp > 2.0) & (otype == VEHICLE)))
+    mov = ok & (disp > 2.0) & (otype == VEHICLE)
+    seen = fut == 1.0  # WOMD predicts mostly tracks seen over the whole future
+    moving = np.concatenate((rng.permutation(np.flatnonzero(mov & seen)),
+                             rng.permutation(np.flatnonzero(mov & ~seen))))
+    others = np.flatnonzero(ok & ~mov)
     k = int(min(rng.choice(np.arange(1, 9), p=[.2, .2, .15, .13, .1, .08, .07, .07]),
                 len(moving) + len(others) + 1))
     chosen: list[int] = []
     if sdc_valid[CURRENT_INDEX] and rng.random() < 0.25:
         chosen.append(0)
-    pool = list(rng.permutation(moving)) + list(rng.permutation(others))
+    pool = list(moving) + list(rng.permutation(others))
     while len(chosen) < k and pool:
         take = pool.pop(0 if (rng.random() < 0.85 or len(pool) == 1) else len(pool) - 1)
         chosen.append(int(take))

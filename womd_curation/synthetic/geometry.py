@@ -57,6 +57,24 @@ def hermite(p0: np.ndarray, t0: np.ndarray, p1: np.ndarray, t1: np.ndarray,
     return ((b0 * p0 + b1 * (m * t0)) + b2 * p1) + b3 * (m * t1)
 
 
+def blend(ra: np.ndarray, rb: np.ndarray, s0: float, start: float, dur: float
+          ) -> tuple[np.ndarray, float, float]:
+    """A lane change from polyline ra to rb (point-aligned, (n, 2)): a quintic smoothstep
+    over `dur` metres from arc length `start` (moved so that it begins after s0 + 2 m and
+    completes 5 m before ra's end where it can). Returns the path and the change's start and
+    end arc lengths."""
+    d = ra[1:] - ra[:-1]
+    sa = np.empty(len(ra))
+    sa[0] = 0.0
+    np.cumsum(np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]), out=sa[1:])
+    end = sa[-1] - 5.0
+    dur = min(dur, max(end - s0 - 5.0, 10.0))
+    start = max(min(start, end - dur), s0 + 2.0)
+    u = np.clip((sa - start) / dur, 0.0, 1.0)
+    w = (u * u * u) * (10 - 15 * u + 6 * (u * u))  # quintic smoothstep (no `**`: pow differs by CPU)
+    return resample(ra * (1 - w)[:, None] + rb * w[:, None]), start, start + dur
+
+
 def unit(angle: float) -> np.ndarray:
     return fm.unit(angle)
 

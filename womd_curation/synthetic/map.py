@@ -70,7 +70,8 @@ class RoadMap:
         road_lines, road_edges: (type code, (n, 2) polyline).
         crosswalks, speed_bumps, driveways: (4, 2) polygons.
         stop_signs: (position (2,), junction lane indices controlled).
-        parking: curb-side polylines where parked cars stand, in traffic direction.
+        parking: curb-side polylines where parked cars stand, in traffic direction, point-
+            aligned with the raw polyline of the lane beside them (`parking_lanes`).
         sidewalks: polylines pedestrians walk along.
         crosswalk_paths: (2, 2) start / end points across a crosswalk (one per crosswalk).
         lane_width: metres.
@@ -97,6 +98,7 @@ class RoadMap:
     num_groups: int = 0
     crosswalk_arms: list[int] = field(default_factory=list)  # arm of each crosswalk (-1: mid-block)
     curve_radius: float = np.inf  # the tightest road curve (single-road layouts)
+    parking_lanes: list[int] = field(default_factory=list)  # curb-side lane beside each strip
 
 
 
@@ -125,6 +127,7 @@ class _Builder:
         self.bumps: list[np.ndarray] = []
         self.driveways: list[np.ndarray] = []
         self.parking: list[np.ndarray] = []
+        self.parking_lanes: list[int] = []
         self.sidewalks: list[np.ndarray] = []
         self.cw_paths: list[np.ndarray] = []
         self.stop_signs: list[tuple[np.ndarray, list[int]]] = []
@@ -183,6 +186,7 @@ class _Builder:
                 self.lines.append((SOLID_WHITE, offset(ref, side * lane_edge, nrm)))
                 strip = offset(ref, side * (lane_edge + park_w / 2), nrm)
                 self.parking.append(strip if side < 0 else strip[::-1])
+                self.parking_lanes.append((outs if side < 0 else ins)[-1])
             curb = lane_edge + (park_w if has_park else 0.0)
             sides.append(curb)
             edge = offset(ref, side * curb, nrm)
@@ -275,7 +279,7 @@ def single_road(rng: np.random.Generator, layout: str, length: float, small: boo
                                     ref[k] + nrm * (road.half_in + 1.5)]))
     return RoadMap(layout, "none", b.lanes, b.lines, b.edges, b.crosswalks, b.bumps, b.driveways,
                    [], b.parking, b.sidewalks, b.cw_paths, w, (n_out, n_in), [], 0,
-                   [-1] * len(b.crosswalks), radius)
+                   [-1] * len(b.crosswalks), radius, b.parking_lanes)
 
 
 def _turn_of(dir_in: np.ndarray, dir_out: np.ndarray) -> str | None:
@@ -386,21 +390,25 @@ def junction(rng: np.random.Generator, layout: str, arm_length: float, small: bo
     return RoadMap(layout, control, b.lanes, b.lines, b.edges, b.crosswalks, b.bumps, b.driveways,
                    b.stop_signs, b.parking, b.sidewalks, b.cw_paths, w, (sec_main[0], sec_main[1]),
                    [float(angles[a]) for a in arms_present], 2 if control == "signal" else 0,
-                   list(arms_present) if has_cw else [])
+                   list(arms_present) if has_cw else [], parking_lanes=b.parking_lanes)
 
 
 # WOMD-size maps (the "real" preset): road length and junction arm length ranges (m), sized
 # so that maps hold 10k-40k points in 200-650 features, as real WOMD scenarios do.
 REAL_ROAD_M = (700.0, 950.0)
 REAL_ARM_M = (235.0, 370.0)
+# The "small" preset: long enough that traffic at urban speeds (real WOMD moving vehicles:
+# 53 m median, 106 m p90 in 8 s) can stay on the map for the 9.1 s.
+SMALL_ROAD_M = (180.0, 240.0)
+SMALL_ARM_M = (60.0, 85.0)
 
 
 def make_map(rng: np.random.Generator, layout: str, small: bool) -> RoadMap:
     """A layout sized for the preset: `small` keeps arms short and lanes few."""
     if layout in ("straight", "curve"):
-        length = float(rng.uniform(90.0, 130.0) if small else rng.uniform(*REAL_ROAD_M))
+        length = float(rng.uniform(*SMALL_ROAD_M) if small else rng.uniform(*REAL_ROAD_M))
         return single_road(rng, layout, length, small)
-    arm = float(rng.uniform(28.0, 42.0) if small else rng.uniform(*REAL_ARM_M))
+    arm = float(rng.uniform(*SMALL_ARM_M) if small else rng.uniform(*REAL_ARM_M))
     return junction(rng, layout, arm, small)
 
 

@@ -35,8 +35,8 @@ PEDESTRIAN, CYCLIST = 2, 3
 class TrackingNoise:
     """Noise sigmas (per channel, the median track) and correlations; SI units."""
 
-    along_m: float = 0.012
-    across_m: float = 0.003
+    along_m: float = 0.0135
+    across_m: float = 0.0034
     phi_pos: float = 0.4
     level_log_sd: float = 0.45
     outlier_share: float = 0.04
@@ -57,15 +57,16 @@ class TrackingNoise:
 NOISE = TrackingNoise()
 
 
-def ar1(rng: np.random.Generator, shape: tuple[int, ...], phi: float) -> np.ndarray:
-    """Unit-variance stationary AR(1) series along the last axis, shape (..., steps)."""
-    w = rng.standard_normal(shape)
-    out = np.empty(shape)
-    out[..., 0] = w[..., 0]
-    g = float(np.sqrt(1.0 - phi * phi))
-    for t in range(1, shape[-1]):
-        out[..., t] = phi * out[..., t - 1] + g * w[..., t]
-    return out
+def ar1(rng: np.random.Generator, shape: tuple[int, ...], phi: np.ndarray) -> np.ndarray:
+    """Unit-variance stationary AR(1) series along the last axis, shape (..., steps); phi
+    broadcasts against shape[:-1]."""
+    w = rng.standard_normal((shape[-1],) + tuple(shape[:-1]))  # time first: contiguous steps
+    phi = np.broadcast_to(np.asarray(phi, dtype=float), shape[:-1])
+    out = np.sqrt(1.0 - phi * phi) * w
+    out[0] = w[0]
+    for t in range(1, len(w)):
+        out[t] += phi * out[t - 1]
+    return np.moveaxis(out, 0, -1)
 
 
 def add_tracking_noise(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, heading: np.ndarray,
@@ -85,9 +86,9 @@ def add_tracking_noise(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, h
     pos_level[sdc] = noise.sdc_gain
     vel_level[sdc] = noise.sdc_vel_gain
     hd_sigma[sdc] = noise.heading_rad * noise.sdc_gain
-    e = ar1(rng, (2, n, steps), noise.phi_pos)
-    ev = ar1(rng, (2, n, steps), noise.phi_vel)
-    eh = ar1(rng, (n, steps), noise.phi_heading)
+    phi = np.array([noise.phi_pos, noise.phi_pos, noise.phi_vel, noise.phi_vel, noise.phi_heading])
+    e = ar1(rng, (5, n, steps), phi[:, None])  # along, across, velocity along, across, heading
+    ev, eh = e[2:4], e[4]
     s, c = fm.sincos(heading)
     along = e[0] * (noise.along_m * pos_level)[:, None]
     across = e[1] * (noise.across_m * pos_level)[:, None]

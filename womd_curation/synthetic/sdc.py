@@ -16,13 +16,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from womd_curation.synthetic import fmath as fm
-from womd_curation.synthetic.geometry import resample
+from womd_curation.synthetic.geometry import blend
 from womd_curation.synthetic.map import LANE_SURFACE, Lane, RoadMap
 from womd_curation.synthetic.sim import Mover
 
 MANEUVERS = ("cruise", "accelerate", "brake_to_stop", "left_turn", "right_turn", "lane_change",
              "wait_at_red", "static")
 MPH = 0.44704  # m/s
+CURB_START = 0.4  # share of "accelerate" SDCs on a single road that leave a parking strip
 
 
 class FastRng:
@@ -120,13 +121,19 @@ def _clear_behind(v_sdc: float, v_lane: float) -> float:
     return 10.0 + max(0.0, v_lane * v_lane - v_sdc * v_sdc) / (2 * 2.0) + v_lane
 
 
-def random_route(rng: np.random.Generator, lanes: list[Lane], start: int, n_max: int = 4
-                 ) -> list[int]:
-    """Lanes from `start` on, taking a random successor at each junction."""
+def random_route(rng: np.random.Generator, lanes: list[Lane], start: int, n_max: int = 4,
+                 p_straight: float = 0.7) -> list[int]:
+    """Lanes from `start` on; at a junction straight on with probability `p_straight` (where
+    the lane goes straight on), else a random turn (real traffic mostly goes straight)."""
     route = [start]
     while len(route) < n_max and lanes[route[-1]].succ:
         succ = lanes[route[-1]].succ
-        route.append(int(succ[rng.integers(len(succ))]))
+        ahead = [c for c in succ if lanes[c].turn == "straight"]
+        turns = [c for c in succ if lanes[c].turn != "straight"]
+        if ahead and (not turns or rng.random() < p_straight):
+            route.append(int(ahead[rng.integers(len(ahead))]))
+        else:
+            route.append(int(turns[rng.integers(len(turns))]))
     return route
 
 
@@ -151,19 +158,20 @@ class SdcPlan:
 
 
 def choose_maneuver(rng: np.random.Generator, rmap: RoadMap, p_static: float) -> str:
-    """The SDC's maneuver: static with probability p_static, else one the layout allows."""
+    """The SDC's maneuver: static with probability p_static, else one the layout allows
+    (cruising most often: real driving is mostly steady)."""
     if rng.random() < p_static:
         return "static"
     if rmap.layout in ("straight", "curve"):
         multi = max(rmap.lanes_per_direction) >= 2
         names = ["cruise", "accelerate", "brake_to_stop", "lane_change"]
-        p = np.array([0.3, 0.2, 0.2, 0.3 if multi else 0.0])
+        p = np.array([0.45, 0.15, 0.12, 0.3 if multi else 0.0])
     elif rmap.control == "signal":
         names = ["cruise", "accelerate", "brake_to_stop", "left_turn", "right_turn", "wait_at_red"]
-        p = np.array([0.15, 0.1, 0.15, 0.22, 0.2, 0.18])
+        p = np.array([0.28, 0.08, 0.1, 0.15, 0.13, 0.16])
     elif rmap.control == "minor_stop":
         names = ["cruise", "accelerate", "brake_to_stop", "left_turn", "right_turn"]
-        p = np.array([0.15, 0.15, 0.15, 0.3, 0.25])
+        p = np.array([0.3, 0.12, 0.12, 0.24, 0.22])
     else:  # all-way stop: nobody cruises through
         names = ["accelerate", "brake_to_stop", "left_turn", "right_turn"]
         p = np.array([0.25, 0.15, 0.33, 0.27])
@@ -265,16 +273,19 @@ def _plan_road(rng: np.random.Generator, rmap: RoadMap, maneuver: str) -> SdcPla
         m = _sdc_mover(rng, [a], s0, v0, v0 * float(rng.uniform(0.98, 1.05)))
         start = s0 + v0 * float(rng.uniform(1.5, 4.5))
         dur = v0 * float(rng.uniform(3.5, 6.0))
-        ra, rb = lane.raw, lanes[b].raw
-        sa = np.concatenate(([0.0], np.cumsum(fm.hypot(*np.diff(ra, axis=0).T))))
-        end = sa[-1] - 5.0  # the change completes on the road, whatever its length
-        dur = min(dur, max(end - s0 - 5.0, 10.0))
-        start = max(min(start, end - dur), s0 + 2.0)
-        u = np.clip((sa - start) / dur, 0.0, 1.0)
-        w = (u * u * u) * (10 - 15 * u + 6 * (u * u))  # quintic smoothstep (no `**`: pow differs by CPU)
-        m.path = resample(ra * (1 - w)[:, None] + rb * w[:, None])
+        m.path = blend(lane.raw, lanes[b].raw, s0, start, dur)[0]
         truth["lane_change_to"] = "left" if b == lane.left else "right"
         reserved[b] = [(s0 - 40.0, lanes[b].length)]
+    elif maneuver == "accelerate" and rmap.parking_lanes and rng.random() < CURB_START:
+        k = int(rng.integers(len(rmap.parking_lanes)))  # leaving the curb
+        a = rmap.parking_lanes[k]
+        lane, reserved = lanes[a], {a: []}
+        s0 = float(rng.uniform(10.0, 0.3 * lane.length))
+        m = _sdc_mover(rng, [a], s0, 0.0, float(rng.uniform(9.0, min(15.0, limit + 3.0))),
+                       a_max=float(rng.uniform(1.3, 2.3)))
+        m.path = blend(rmap.parking[k], lane.raw, s0, s0 + float(rng.uniform(0.5, 3.0)),
+                       float(rng.uniform(12.0, 25.0)))[0]
+        slot = (k, s0 - m.length / 2 - 6.0, s0 + m.length / 2 + 6.0)
     elif maneuver == "accelerate":
         m = _sdc_mover(rng, [a], s0, float(rng.uniform(0.3, 5.0)),
                        float(rng.uniform(11.0, min(17.0, limit + 4.0))), a_max=float(rng.uniform(1.3, 2.3)))

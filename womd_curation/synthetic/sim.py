@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from womd_curation.synthetic import fmath as fm
+from womd_curation.synthetic.lateral import Offsets, offsets, shift
 from womd_curation.synthetic.map import Lane, RoadMap
 from womd_curation.synthetic.signals import CAUTION, GO, STOP
 
@@ -127,6 +128,11 @@ def _grid_paths(raw: list[np.ndarray], start: np.ndarray, span: float
         g = start[i] + steps
         px[i] = np.interp(g, cs, xs)
         py[i] = np.interp(g, cs, ys)
+    return px, py, _tangent(px, py)
+
+
+def _tangent(px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """Tangent heading (n, M) of grid paths, unwrapped along each path."""
     dx = np.empty_like(px)
     dy = np.empty_like(py)
     dx[:, 1:-1], dy[:, 1:-1] = px[:, 2:] - px[:, :-2], py[:, 2:] - py[:, :-2]
@@ -135,7 +141,7 @@ def _grid_paths(raw: list[np.ndarray], start: np.ndarray, span: float
     hd = fm.arctan2(dy, dx)
     jumps = np.diff(hd, axis=1)
     hd[:, 1:] -= 2 * np.pi * np.cumsum(np.round(jumps / (2 * np.pi)), axis=1)
-    return px, py, hd
+    return hd
 
 
 def _envelope(hd: np.ndarray, v_target: np.ndarray, a_lat: np.ndarray, b_curve: float = 1.6
@@ -271,8 +277,10 @@ SUB = 3  # internal steps of SUB * DT; the 0.1 s output is exact constant-accele
 SIM_DT = SUB * DT
 
 
-def simulate(movers: list[Mover], rmap: RoadMap, group_states: np.ndarray) -> SimResult:
-    """Step all movers over the 9 s; `group_states` is (num_groups, 91) true signal states."""
+def simulate(movers: list[Mover], rmap: RoadMap, group_states: np.ndarray,
+             lateral: Offsets | None = None) -> SimResult:
+    """Step all movers over the 9 s; `group_states` is (num_groups, 91) true signal states;
+    `lateral`: where in their lanes the movers drive (`.lateral`; None: on the paths)."""
     n = len(movers)
     raw = [prepare(m, rmap) for m in movers]
     p = np.array([[m.s0, m.v0, m.v_target, m.a_max, m.b, m.tau, m.g0, m.length / 2, m.s_line,
@@ -281,6 +289,10 @@ def simulate(movers: list[Mover], rmap: RoadMap, group_states: np.ndarray) -> Si
     g_start = np.round(np.maximum(s - 2.0, 0.0) / DS) * DS  # grid: where each mover can get to
     span = float(np.max(np.maximum(v, vt)) * 9.3 + 12.0)
     px, py, hd = _grid_paths(raw, g_start, span)
+    if lateral is not None:
+        grid_s = g_start[:, None] + DS * np.arange(px.shape[1])
+        px, py = shift(px, py, offsets(lateral, grid_s, hd, DS))
+        hd = _tangent(px, py)
     env = _envelope(hd, vt, a_lat)
     m_grid = env.shape[1]
     env_flat = env.ravel()

@@ -1,0 +1,95 @@
+"""Where in its lane a synthetic driver drives: a lateral offset from the path (lane centreline
+or explicit path) as a function of arc length, so that a standing vehicle stays put.
+
+d(s) = bias + a sin(2 pi s / lambda + phase) + cut * clip(kappa(s) * R_CUT, -1, 1)
+
+- bias: the driver holds the lane off-centre (left positive);
+- a slow sinusoid (wavelength 40-160 m): the wander within the lane, whose slope turns
+  the heading by a few hundredths of a radian on straight roads (real WOMD: 0.03 rad median
+  |heading change| over 8 s);
+- cut: inside a turn (kappa: signed path curvature, smoothed over ~12 m) the driver cuts the
+  corner (cut > 0, towards the inside) or swings wide (cut < 0), fully where the turn radius
+  is at most R_CUT.
+
+The SDC (an automated vehicle) keeps closer to the centreline than the other drivers (real
+WOMD egos: 0.10 m median for the SDC, 0.32 m for the other tracks to predict).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from womd_curation.synthetic import fmath as fm
+
+R_CUT = 15.0  # m
+SMOOTH = 25  # grid points (of 0.5 m) of the curvature average
+
+
+@dataclass(frozen=True)
+class LateralStyle:
+    """A population of drivers: bias std and clip, wander amplitude range, cut range (m)."""
+
+    bias_sd: float
+    bias_max: float
+    wander: tuple[float, float]  # amplitude of the sinusoid
+    cut: tuple[float, float]
+
+
+STYLES = {
+    "sdc": LateralStyle(0.12, 0.35, (0.0, 0.15), (-0.1, 0.5)),
+    "vehicle": LateralStyle(0.35, 0.9, (0.05, 0.55), (-0.5, 1.5)),
+    "cyclist": LateralStyle(0.15, 0.3, (0.0, 0.2), (0.0, 0.3)),
+}
+
+
+@dataclass(frozen=True)
+class Offsets:
+    """Per-mover parameters, (n,) each."""
+
+    bias: np.ndarray
+    amp: np.ndarray
+    wavenumber: np.ndarray  # 2 pi / lambda
+    phase: np.ndarray
+    cut: np.ndarray
+
+
+def draw_offsets(rng: np.random.Generator, roles: list[str]) -> Offsets:
+    """Offset parameters for movers of the given roles ("sdc", "cyclist", anything else a
+    vehicle)."""
+    n = len(roles)
+    st = [STYLES.get(r, STYLES["vehicle"]) for r in roles]
+    sd = np.array([s.bias_sd for s in st])
+    cap = np.array([s.bias_max for s in st])
+    lo_w, hi_w = np.array([s.wander for s in st]).T
+    lo_c, hi_c = np.array([s.cut for s in st]).T
+    bias = np.clip(sd * rng.standard_normal(n), -cap, cap)
+    amp = lo_w + (hi_w - lo_w) * rng.random(n)
+    wavenumber = 2 * np.pi / rng.uniform(40.0, 160.0, n)
+    phase = rng.uniform(0.0, 2 * np.pi, n)
+    cut = lo_c + (hi_c - lo_c) * rng.random(n)
+    return Offsets(bias, amp, wavenumber, phase, cut)
+
+
+def offsets(p: Offsets, s: np.ndarray, heading: np.ndarray, ds: float) -> np.ndarray:
+    """Lateral offsets (n, M) at absolute arc lengths s (n, M) of paths with tangent heading
+    (n, M, unwrapped) on a grid of step ds."""
+    d = p.bias[:, None] + p.amp[:, None] * fm.sin(p.wavenumber[:, None] * s + p.phase[:, None])
+    kappa = np.gradient(heading, ds, axis=1)
+    h = SMOOTH // 2
+    c = np.cumsum(np.pad(kappa, ((0, 0), (h + 1, h)), mode="edge"), axis=1)
+    kappa = (c[:, SMOOTH:] - c[:, :-SMOOTH]) / SMOOTH
+    return d + p.cut[:, None] * np.clip(kappa * R_CUT, -1.0, 1.0)
+
+
+def shift(px: np.ndarray, py: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Paths (n, M), points ~equally spaced, moved d (n, M) metres to their left (normals from
+    central differences)."""
+    dx = np.empty_like(px)
+    dy = np.empty_like(py)
+    dx[:, 1:-1], dy[:, 1:-1] = px[:, 2:] - px[:, :-2], py[:, 2:] - py[:, :-2]
+    dx[:, 0], dy[:, 0] = px[:, 1] - px[:, 0], py[:, 1] - py[:, 0]
+    dx[:, -1], dy[:, -1] = px[:, -1] - px[:, -2], py[:, -1] - py[:, -2]
+    k = d / np.maximum(np.sqrt(dx * dx + dy * dy), 1e-9)
+    return px - dy * k, py + dx * k
