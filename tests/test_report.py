@@ -197,6 +197,15 @@ def test_new_experiments_metrics_and_figures_appear_without_a_code_change(chain,
     assert "<th>collision_rate</th>" in weights and ">0.250<" in weights
 
 
+def test_the_guidance_experiment_shows_each_cost_mix_and_the_no_oracle_headline(page):
+    html = page.read_text()
+    table = html.split('id="exp-guidance"', 1)[1].split("</table>", 1)[0]
+    assert "<th>guidance_costs</th>" in table and "<th>collision_or_offroad_rate</th>" in table
+    assert ">no_oracle<" in table and ">all<" in table and ">none<" in table
+    assert ("no oracle input (collision, off-road, comfort), K = 6: at w = 4 collision or "
+            "off-road ") in unescape(html)
+
+
 def test_a_model_trained_on_a_selection_is_reproduced_with_it(chain, tmp_path, capsys):
     from pipelines.selection import select_where
 

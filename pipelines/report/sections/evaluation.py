@@ -128,10 +128,12 @@ def evaluation(ctx: Context, m: Manifest) -> str:
             parts.append(_by_maneuver(results, int(m.config.get("k", 20))))
         parts.append(details("polars: the tables from results.parquet", snippet(
             root / "results.parquet",
-            'df.filter(pl.col("k") == 20).group_by("method", "goal", "num_steps").agg(\n'
-            '    pl.col("min_ade", "min_fde", "miss").fill_nan(None).mean()).collect()\n'
-            'df.filter(pl.col("k") == 20).group_by("method", "goal", "num_steps", "maneuver")'
-            '.agg(\n    pl.col("min_ade").fill_nan(None).mean(), pl.len()).collect()')))
+            'runs = ["method", "goal", "num_steps", "guidance", "guidance_costs"]\n'
+            'df.filter(pl.col("k") == 20).group_by(runs).agg(\n'
+            '    pl.col("min_ade", "min_fde", "miss", "collision_or_offroad_rate")'
+            '.fill_nan(None).mean()).collect()\n'
+            'df.filter(pl.col("k") == 20).group_by(*runs, "maneuver").agg(\n'
+            '    pl.col("min_ade").fill_nan(None).mean(), pl.len()).collect()')))
     parts.append(artifact_images(ctx, m))
     others = _parquet_tables(ctx, m, skip=("results.parquet",))
     if others:
