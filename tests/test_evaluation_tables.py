@@ -82,6 +82,7 @@ def test_a_table_per_mix_and_the_headline_from_the_no_oracle_mix():
     assert "all costs (the route cost reads the oracle goal)" in guidance_headline(
         only_all, runs, 4, 4.0)
     assert "w = 1 was not scored" in guidance_headline(keys, runs, 4, 1.0)
+    assert "the chosen weight is 0 (unguided)" in guidance_headline(keys, runs, 4, 0.0)
 
 
 def test_rows_without_the_union_column_read_a_dash():

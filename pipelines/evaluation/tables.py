@@ -194,7 +194,8 @@ def guidance_headline(keys: list[str], runs: dict[str, dict], k: int, chosen: fl
     row = next((r for r in rows if r["guidance"] == chosen and chosen), None)
     head = f"guidance  {MIX_TITLES.get(mix, mix)}, K = {k}: "
     if row is None:
-        return head + f"the chosen weight w = {chosen:g} was not scored"
+        return head + ("the chosen weight is 0 (unguided)" if not chosen else
+                       f"the chosen weight w = {chosen:g} was not scored")
     base = rows[0]
     return (head + f"at w = {chosen:g} collision or off-road {fmt(row['unsafe'])} against "
             f"{fmt(base['unsafe'])} unguided ({_pct(row['d_unsafe'])}), minADE "
