@@ -2,17 +2,20 @@
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
-TORCH_VERSION ?= 2.13.0
+# The lock: the exact version of every package of the venv (constraints.txt says how it
+# was made); the byte-pinned chain test requires its versions (EV_REQUIRE_PINNED below).
+LOCK := constraints.txt
+TORCH_VERSION := $(shell sed -n 's/^torch==//p' $(LOCK))
 
 .PHONY: demo report test install proto bench clean
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml $(LOCK)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -c $(LOCK) --upgrade pip
 	# torch first, pinned, so that the range in pyproject.toml is already satisfied
 	# (a bare `torch` would pull a multi-GB CUDA build).
-	$(PY) -m pip install -q "torch==$(TORCH_VERSION)"
-	$(PY) -m pip install -q -e ".[test]"
+	$(PY) -m pip install -q -c $(LOCK) "torch==$(TORCH_VERSION)"
+	$(PY) -m pip install -q -c $(LOCK) -e ".[test]"
 	touch $@
 
 install: $(VENV)/.installed
@@ -24,8 +27,10 @@ demo: install
 report: install
 	$(VENV)/bin/pipelines report --artifacts demo_out/artifacts --out demo_out/report
 
+# EV_REQUIRE_PINNED=1: tests/test_pinned_chain.py fails (instead of skipping) where the
+# byte-writing libraries are not the versions its pin was made with.
 test: install
-	$(PY) -m pytest -q
+	EV_REQUIRE_PINNED=1 $(PY) -m pytest -q
 
 bench: install
 	$(PY) benchmarks/bench_read_decode.py

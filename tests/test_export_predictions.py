@@ -192,7 +192,8 @@ def test_official_metrics_script_agrees_with_evaluate(sdc, tmp_path):
     python = os.environ.get("EV_WOD_PYTHON")
     if not python:
         pytest.skip("EV_WOD_PYTHON not set (a python with waymo-open-dataset-tf-2-12-0 and its "
-                    "pins, see README 'Using it from TensorFlow / JAX')")
+                    "pins, constraints-wod.txt; .ci/run builds one, see README 'The official "
+                    "metrics and the submission format')")
     out, js = tmp_path / "p.binproto", tmp_path / "m.json"
     assert _run("export-predictions", "--artifacts", sdc, "--out", out) == 0
     done = subprocess.run([python, str(REPO / "tools" / "official_motion_metrics.py"),

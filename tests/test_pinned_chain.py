@@ -9,7 +9,9 @@ What is pinned, and how exactly:
   fingerprint depends only on configs, schema versions and input fingerprints.
 - file digests of the data stages (curate, features, stats, latents' ``complete`` arrays and
   every metadata file): equal, where the byte-writing libraries are the pinned versions
-  (else skipped with the drift named: Parquet writers put their version in the file).
+  (else skipped with the drift named: Parquet writers put their version in the file; a
+  failure instead where EV_REQUIRE_PINNED=1, as `make test` and .ci/run set: their venvs
+  install the lock ``constraints.txt``, which holds those versions).
   Their arithmetic is exact or elementwise IEEE (float64 cos / sin of the ego frame go to
   libm; a last-bit difference there would have to cross a float32 rounding to show).
 - files computed through BLAS / LAPACK (pca: the covariance products and ``eigh``, its
@@ -45,6 +47,8 @@ REPO = Path(__file__).resolve().parents[1]
 CHAIN = ("curate", "features", "stats", "pca", "latents")
 BYTE_WRITERS = ("numpy", "pyarrow", "polars", "zarr", "scikit-learn", "protobuf", "numcodecs")
 BLAS_STAGES = ("pca", "latents")
+REQUIRE_ENV = "EV_REQUIRE_PINNED"  # set: a drift of BYTE_WRITERS fails instead of skipping
+LOCK = REPO / "constraints.txt"
 
 # Absolute tolerances of the BLAS-derived values (first matching key prefix wins). Measured
 # between this machine's default run and the emulated older CPU (AVX-512 vs AVX2 / baseline
@@ -236,13 +240,29 @@ def check_file_names(measured: dict, pinned: dict) -> None:
             want["blas_files"], stage
 
 
+def version_drift(pinned_versions: dict[str, str], installed: dict[str, str]) -> dict[str, str]:
+    """{library: "pinned -> installed"} of the byte writers whose versions differ."""
+    return {k: f"{pinned_versions.get(k)} -> {v}" for k, v in installed.items()
+            if pinned_versions.get(k) != v}
+
+
+def require_pinned_versions(drift: dict[str, str]) -> None:
+    """Nothing when there is no drift. Else a failure where the run asks for the pinned
+    versions (EV_REQUIRE_PINNED=1: `make test`, .ci/run, whose venvs install the lock
+    constraints.txt), a skip naming the drift elsewhere."""
+    if not drift:
+        return
+    what = f"byte-writing libraries differ from the pin ({drift})"
+    if os.environ.get(REQUIRE_ENV, "") not in ("", "0"):
+        pytest.fail(f"{what}, and {REQUIRE_ENV} is set: install the lock (pip install -c "
+                    f"constraints.txt ...) or re-pin (EV_REPIN=1) with the new versions in "
+                    f"constraints.txt", pytrace=False)
+    pytest.skip(f"{what}; fingerprints, file names and values were still compared "
+                f"({REQUIRE_ENV}=1 makes this a failure)")
+
+
 def check_portable_digests(measured: dict, pinned: dict) -> None:
-    now = _versions()
-    drift = {k: f"{pinned['versions'].get(k)} -> {v}" for k, v in now.items()
-             if pinned["versions"].get(k) != v}
-    if drift:
-        pytest.skip(f"byte-writing libraries differ from the pin ({drift}); fingerprints, "
-                    "file names and values were still compared")
+    require_pinned_versions(version_drift(pinned["versions"], _versions()))
     for stage in CHAIN:
         want, got = pinned["chain"][stage]["files"], measured[stage]["files"]
         changed = sorted(k for k in want if want[k] != got[k])
@@ -280,6 +300,41 @@ def test_a_rebuild_here_gives_the_same_bytes(chain_root, measured, tmp_path):
     again = _manifests(tmp_path)
     for stage in BLAS_STAGES:
         assert again[stage] == measured[stage], stage
+
+
+# ---------------------------------------------------------------- the pinned versions
+
+
+def _lock_versions(text: str) -> dict[str, str]:
+    """{normalised name: version} of a constraints file's ``name==version`` lines."""
+    found = {}
+    for line in text.splitlines():
+        name, sep, version = line.split("#", 1)[0].strip().partition("==")
+        if sep:
+            found[name.strip().lower().replace("_", "-")] = version.strip()
+    return found
+
+
+def test_the_lock_installs_the_pinned_byte_writers(pinned):
+    """constraints.txt (what `make install` and .ci/run install) holds each byte writer at
+    the version the pin was made with, so that the digest check runs there."""
+    lock = _lock_versions(LOCK.read_text())
+    assert {k: lock.get(k) for k in BYTE_WRITERS} == pinned["versions"]
+
+
+def test_a_drift_fails_when_the_pinned_versions_are_required(monkeypatch):
+    drift = version_drift({"numpy": "2.4.6", "zarr": "3.1.6"}, {"numpy": "2.5.0", "zarr": "3.1.6"})
+    assert drift == {"numpy": "2.4.6 -> 2.5.0"}
+    monkeypatch.setenv(REQUIRE_ENV, "1")
+    with pytest.raises(pytest.fail.Exception, match=r"numpy.*2\.4\.6 -> 2\.5\.0"):
+        require_pinned_versions(drift)
+    require_pinned_versions({})                                   # no drift: nothing
+    monkeypatch.delenv(REQUIRE_ENV)
+    with pytest.raises(pytest.skip.Exception, match="2.4.6 -> 2.5.0"):
+        require_pinned_versions(drift)                            # a plain run: a skip
+    monkeypatch.setenv(REQUIRE_ENV, "0")
+    with pytest.raises(pytest.skip.Exception):
+        require_pinned_versions(drift)
 
 
 # ---------------------------------------------------------------- the chain on an older CPU
