@@ -2,8 +2,10 @@
 process (``train(...)``) or in each rank under torchrun (``python -m torch.distributed.run
 --standalone --nproc-per-node 2 tests/_ddp.py STORE CKPT [--pause-at STEP]``).
 
-Rank 0 writes CKPT/history.json at the end. With --pause-at, rank 1 writes CKPT/paused.<pid>
-when it reaches that step and sleeps there (for the test to kill it).
+Rank 0 trains into CKPT and writes CKPT/history.json at the end. A rank r > 0 is given its own
+checkpoint folder, CKPT.rank<r> (the trainer never reads it: rank 0 broadcasts the checkpoint
+it resumes from), so that a file written by that rank shows there. With --pause-at, rank 1
+writes CKPT/paused.<pid> when it reaches that step and sleeps there (for the test to kill it).
 """
 
 from __future__ import annotations
@@ -88,6 +90,11 @@ def trainer(root: Path, ckpt: Path, place: distributed.Dist = distributed.Dist()
                place=place, **kw)
 
 
+def rank_dir(ckpt: Path, rank: int) -> Path:
+    """The checkpoint folder rank `rank` is given (CKPT for rank 0)."""
+    return ckpt if rank == 0 else ckpt.with_name(f"{ckpt.name}.rank{rank}")
+
+
 def curve(history: list[dict]) -> list[tuple]:
     return [(r["step"], r["loss"], r.get("val_loss")) for r in history]
 
@@ -109,7 +116,8 @@ def main() -> None:
                 time.sleep(600)
             return super()._train_step(step)
 
-    t = trainer(args.root, args.ckpt, place, replace(MODEL, model=args.model), Pausing)
+    t = trainer(args.root, rank_dir(args.ckpt, place.rank), place,
+                replace(MODEL, model=args.model), Pausing)
     result = t.run()
     if place.is_main:
         (args.ckpt / "history.json").write_text(json.dumps(result.history))

@@ -1,6 +1,7 @@
 """Training on 2 gloo ranks (torchrun on CPU) against one process: the same loss curve within
 a stated tolerance, a rank killed with SIGKILL fails the whole job cleanly, the job resumes
-exactly with the same world size and within the tolerance with another.
+exactly with the same world size and within the tolerance with another. Rank 1 trains with a
+checkpoint folder of its own (tests/_ddp.py), which must stay absent: only rank 0 writes.
 
 TOLERANCE: the two runs draw the same batches and random numbers (models.draws) and differ
 only in how float32 sums are grouped (each rank's half batch, DDP's gradient average): the
@@ -87,6 +88,7 @@ def test_two_ranks_follow_the_one_process_curve(store, two_ranks, tmp_path):
         torch.testing.assert_close(a["model"][k], b["model"][k], rtol=1e-3, atol=1e-4)
     assert load_checkpoint(ckpt / LATEST)["world_size"] == 2
     assert sorted(p.name for p in ckpt.iterdir()) == [BEST, "history.json", LATEST]
+    assert not _ddp.rank_dir(ckpt, 1).exists()     # rank 1 (own folder) wrote nothing
 
 
 def _wait_for(pattern: str, directory: Path, proc: subprocess.Popen, timeout: float) -> Path:
@@ -116,6 +118,7 @@ def test_killed_rank_fails_cleanly_then_resumes_exactly(store, two_ranks, tmp_pa
     assert not [w for w in workers if w.is_running() and w.status() != psutil.STATUS_ZOMBIE]
     assert load_checkpoint(ckpt / LATEST)["step"] == 10
     assert not (ckpt / "history.json").exists()
+    assert not _ddp.rank_dir(ckpt, 1).exists()
     marker.unlink()
     other = tmp_path / "other_world"
     shutil.copytree(ckpt, other)
@@ -128,6 +131,7 @@ def test_killed_rank_fails_cleanly_then_resumes_exactly(store, two_ranks, tmp_pa
     a, b = load_checkpoint(full_dir / LATEST), load_checkpoint(ckpt / LATEST)
     for key in ("model", "train_model", "ema"):
         assert all(torch.equal(a[key][k], b[key][k]) for k in a[key]), key
+    assert not _ddp.rank_dir(ckpt, 1).exists()     # nor when resuming
 
     resumed = _ddp.trainer(store, other).run()                       # 1 process, from 2
     assert resumed.resumed_from == 10
