@@ -72,13 +72,23 @@ def shutdown() -> None:
         dist.destroy_process_group()
 
 
-def broadcast(obj: Any, place: Dist) -> Any:
-    """Rank 0's `obj` in every rank (picklable objects)."""
+def broadcast(obj: Any, place: Dist, group: Any = None) -> Any:
+    """Rank 0's `obj` in every rank (picklable objects); over `group` (None: the default
+    process group)."""
     if not place.enabled:
         return obj
     box = [obj if place.is_main else None]
-    dist.broadcast_object_list(box, src=0)
+    dist.broadcast_object_list(box, src=0, group=group)
     return box[0]
+
+
+def waiting_group(place: Dist, timeout_s: float) -> Any:
+    """A gloo group of every rank whose collectives wait up to `timeout_s` (the default
+    group's timeout is the train stage's, too short for ranks that wait while rank 0 runs a
+    long stage alone); None when `place` is not distributed. Every rank must call it."""
+    if not place.enabled:
+        return None
+    return dist.new_group(backend="gloo", timeout=datetime.timedelta(seconds=timeout_s))
 
 
 def barrier(place: Dist) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -201,15 +202,28 @@ def cmd_run(args: argparse.Namespace) -> int:
         check = getattr(STAGES[name], "check_config", None)
         if check is not None:
             check(ctx.section(name))
+    gate = None
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # torchrun: only train uses every rank
+        from pipelines.ranks import RankGate
+
+        gate = RankGate.join(ctx.section("train"))
     with shared_clients():  # one Dask cluster for the whole chain
         for name in stages:
-            if name == "train" and args.stage == "all":  # every model evaluate needs
-                results = STAGES[name].run_variants(ctx)
+            def work(name: str = name) -> list:
+                if name == "train" and args.stage == "all":  # every model evaluate needs
+                    return STAGES[name].run_variants(ctx)
+                return [STAGES[name].run(ctx)]
+
+            ran = True
+            if gate is None or name == "train":
+                results = work()
             else:
-                results = [STAGES[name].run(ctx)]
+                results, ran = gate.run_in_rank0(name, work, ctx.store)
             for manifest, hit in results:
                 verdict = "cache hit, skipped" if hit else f"built in {manifest.wall_time_s:.1f} s"
-                print(f"{manifest.ref}: {verdict}; {json.dumps(manifest.counts, sort_keys=True)}")
+                by = "" if ran else f" by rank 0 (rank {gate.place.rank} waited)"
+                print(f"{manifest.ref}: {verdict}{by}; "
+                      f"{json.dumps(manifest.counts, sort_keys=True)}")
     return 0
 
 

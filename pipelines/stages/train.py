@@ -14,7 +14,8 @@ rendezvous options across machines). Every rank reads the artifacts; rank 0 alon
 artifact's lock, writes checkpoints, metrics and the artifact, and tells the others (a
 broadcast) whether the artifact was a cache hit and when it is committed. The fingerprint
 does not depend on the number of processes (the global batch is train.batch_size whatever
-it is); the manifest's counts record world_size and backend.
+it is); the manifest's counts record world_size and backend. Under `torchrun ... pipelines
+run all` (or `data`, `evaluate`) the other stages run in rank 0 alone (pipelines.ranks).
 """
 
 from __future__ import annotations
@@ -136,6 +137,15 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def join_ranks(section: dict[str, Any]) -> tuple[distributed.Dist, torch.device]:
+    """This process's rank (joining torchrun's process group where there are several, with
+    the backend of the device [train] names) and its device. The same call in every stage
+    and in `pipelines run`: the group is made once."""
+    config = resolve_config(section)
+    return distributed.init(distributed.from_env(), _device(config["device"]),
+                            section["dist_timeout_s"])
+
+
 def _latents(ctx: RunContext, lat: Manifest, split: str) -> tuple[np.ndarray, np.ndarray]:
     root = ctx.store.path(latents_stage.STAGE, lat.fingerprint) / latents_stage.STORE
     group = zarr.open_group(root / split, mode="r")
@@ -183,8 +193,7 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
                                "train.selection")
     if chosen is not None:
         inputs[selection.STAGE] = chosen[0].fingerprint
-    place, device = distributed.init(distributed.from_env(), _device(config["device"]),
-                                     section["dist_timeout_s"])
+    place, device = join_ranks(section)
     job = _Job(ctx, section, config, lat, features, pca, names, place, device,
                None if chosen is None else chosen[1])
     if not place.is_main:
