@@ -137,6 +137,12 @@ CASES: dict[str, Case] = {          # "SCRIPT" or "SCRIPT (what)": a case of SCR
          (row(r"4 \*", 9), 1)),
         files=("{tmp}/guidance/guidance_tradeoff.png", "{tmp}/guidance/fanout_guidance.png"),
         chain=True),
+    "guidance_tradeoff.py (no oracle)": Case(
+        ("--features", "{features}", "--model", "{route}/best.pt", "--max-samples", "2",
+         "--weights", "4", "--set", "evaluate.k=2", "--set", "evaluate.num_steps=5",
+         "--costs", "no_oracle"),
+        ((r"^## guidance, no oracle input", 1), (row("0", 9), 1), (row(r"4 \*", 9), 1)),
+        chain=True),
     "realism.py": Case(
         ("womd19", "{shards}/heldout", "--limit", "3", "--json", "{tmp}/realism.json"),
         ((r"^\| statistic \(moving vehicles unless said\) \| A p50 / p90 \| B p50 / p90 \| "
