@@ -140,8 +140,10 @@ def eval_arrays(agents: np.ndarray, agents_valid: np.ndarray, lane_xy: np.ndarra
     along `path` (the ego's (n, 80, 2) future and (n, 80) valid mask), then the random
     lanes (n, P, K, 2) with headings (n, P, K), and each has a road edge
     `edge_offset_m` to its left and to its right (interleaved, so the valid pieces stay a
-    prefix); every piece is stored (eval_map_radius = EVAL_ALL_M). For timing: the lanes and
-    edges cross the path where the random lanes do, so the rates they give mean nothing."""
+    prefix; the road on their left, at the ego's ground, their neighbouring points one step
+    beyond their ends); every piece is stored (eval_map_radius = EVAL_ALL_M). For timing: the
+    lanes and edges cross the path where the random lanes do, so the rates they give mean
+    nothing."""
     n, k = len(agents_valid), lane_xy.shape[2]
     px, ph, pv = _path_pieces(*path, k)     # first: logged driving is on a lane
     lane_xy = np.concatenate([px, lane_xy], 1)[:, :EVAL_LANES]
@@ -162,12 +164,18 @@ def eval_arrays(agents: np.ndarray, agents_valid: np.ndarray, lane_xy: np.ndarra
     lanes_v = np.zeros((n, EVAL_LANES), bool)
     lanes_v[:, :p] = lanes_valid
     normal = np.stack([-np.sin(lane_heading), np.cos(lane_heading)], -1)
-    sides = np.stack([lane_xy + edge_offset_m * normal, lane_xy - edge_offset_m * normal], 2)
+    # WOMD draws road edges with the road on their left: the left one runs against the lane
+    left = (lane_xy + edge_offset_m * normal)[:, :, ::-1]
+    sides = np.stack([left, lane_xy - edge_offset_m * normal], 2)
     e = min(2 * p, EVAL_ROAD_EDGES)
     edges = np.zeros((n, EVAL_ROAD_EDGES, k, 2), np.float32)
     edges[:, :e] = sides.reshape(n, 2 * p, k, 2)[:, :e]
     edges_v = np.zeros((n, EVAL_ROAD_EDGES), bool)
     edges_v[:, :e] = np.repeat(lanes_valid, 2, axis=1)[:, :e]
+    # the points one step beyond each end, on the edge's line; every point at the ego's ground
+    ends = np.zeros((n, EVAL_ROAD_EDGES, 2, 3), np.float32)
+    ends[..., 0, :2] = 2 * edges[:, :, 0] - edges[:, :, 1]
+    ends[..., 1, :2] = 2 * edges[:, :, -1] - edges[:, :, -2]
     return {
         "eval_agents_future": (fut * fut_valid[..., None]).astype(np.float32),
         "eval_agents_future_heading": (fut_heading * fut_valid).astype(np.float32),
@@ -175,6 +183,9 @@ def eval_arrays(agents: np.ndarray, agents_valid: np.ndarray, lane_xy: np.ndarra
         "eval_ego_size": np.tile(np.float32([4.8, 2.0]), (n, 1)),
         "eval_lanes": lanes * lanes_v[..., None, None], "eval_lanes_valid": lanes_v,
         "eval_road_edges": edges * edges_v[..., None, None], "eval_road_edges_valid": edges_v,
+        "eval_road_edges_z": np.zeros((n, EVAL_ROAD_EDGES, k), np.float32),
+        "eval_road_edges_ends": ends * edges_v[..., None, None],
+        "eval_road_edges_ends_valid": np.repeat(edges_v[..., None], 2, axis=2),
         "eval_map_radius": np.full((n, 2), EVAL_ALL_M, np.float32),
     }
 
@@ -190,6 +201,9 @@ def write_store(path: Path, arrays: dict[str, np.ndarray]) -> zarr.Group:
     n = len(arrays["future"])
     group = zarr.open_group(str(path), mode="w")
     for spec in sample_arrays():
+        if spec.name not in arrays:
+            raise KeyError(f"{spec.name}: features.schema has it, synthetic_arrays does not "
+                           f"(benchmarks/_model_inputs.py)")
         a = arrays[spec.name]
         assert a.shape[1:] == spec.shape and a.dtype == spec.dtype, spec
         z = group.create_array(spec.name, shape=a.shape, dtype=a.dtype,

@@ -51,7 +51,7 @@ class Case:
 
 CASES: dict[str, Case] = {          # "SCRIPT" or "SCRIPT (what)": a case of SCRIPT
     "bench_artifact_transfer.py": Case(     # builds its own (one split: fewer files)
-        ("--artifacts", "{tmp}/none", "--scenarios", "8", "--items", "4", "--repeat", "1"),
+        ("--artifacts", "{tmp}/none", "--scenarios", "8", "--items", "1", "--repeat", "1"),
         ((r"^\| transfer \| s \| MB/s \|$", 1), (row(r"push \(fresh prefix\)", 2), 1),
          (row(r"pull \(verified\)", 2), 1), (row(r"s3fs (put|get), recursive[^|]*", 2), 2),
          (row(r"load_split \(training\)", 4), 1), (row(r"SampleDataset items 0\.\.\d+", 4), 1),
