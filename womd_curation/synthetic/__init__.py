@@ -9,7 +9,9 @@ BLAS products, so a seed gives the same bytes on any machine with the same numpy
 builds and OpenBLAS's kernel switched off and compares bytes).
 
 What a scenario holds (layouts: `.map`; the SDC's maneuver: `.sdc`; other agents and
-tracks: `.agents`; signals: `.signals`; the traffic simulation: `.sim`):
+tracks: `.agents`, on the lanes: `.traffic`; signals: `.signals`; the traffic simulation:
+`.sim`; where in its lane a driver drives: `.lateral`; tracking noise: `.noise`). How it moves
+is calibrated against real WOMD with `womd_curation.realism` (`benchmarks/realism.py`):
 
 - 91 timestamps at 10 Hz with WOMD-like jitter, current_time_index 10, a 16-hex scenario_id;
 - a road layout (straight road, curve, 3-way or 4-way junction; 1-3 lanes each way) with lane
@@ -22,11 +24,16 @@ tracks: `.agents`; signals: `.signals`; the traffic simulation: `.sim`):
   `MANEUVERS`; at junctions the same approach leads straight, left or right, so the goal
   matters; a share never moves and a share has validity gaps (1-4 and >4 steps, sometimes
   over the current step);
-- other vehicles on lanes (platoons, queues at red lights that leave on green), parked cars at
-  the curb, pedestrians on sidewalks and crosswalks, cyclists, a few other objects; tracks
-  appear and disappear; invalid states carry only center_z = -1 and valid = false; some
-  headings lie outside [-pi, pi) as in WOMD;
-- tracks_to_predict (1-8, mostly moving vehicles, sometimes the SDC) and objects_of_interest.
+- other vehicles on lanes (platoons at 0.6-1x the limit, mostly straight on at junctions,
+  queues at red lights that leave on green, lane changes, cars pulling out of and into the
+  parking strips), parked cars at the curb, pedestrians on sidewalks and crosswalks, cyclists,
+  a few other objects; tracks appear and disappear; invalid states carry only center_z = -1
+  and valid = false; some headings lie outside [-pi, pi) as in WOMD;
+- drivers off the lane centreline (a bias, a slow wander, corners cut or taken wide; the SDC
+  closer to it) and tracking noise on every written state (AR(1), mostly along the direction
+  of travel, a level per track; the SDC's localisation a tenth of it);
+- tracks_to_predict (1-8, mostly moving vehicles seen over the whole future, sometimes the
+  SDC) and objects_of_interest.
 
 `generate_shards` also writes `_synthetic_truth.parquet` (one row per scenario, the columns of
 `ScenarioTruth`): the ground truth later stages test against.

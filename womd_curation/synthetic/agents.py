@@ -89,10 +89,13 @@ def spawn_parked(rng: np.random.Generator, rmap: RoadMap, n: int,
             ln = float(rng.uniform(4.2, 5.2))
         tan = fm.arctan2(float(-nn[0]), float(nn[1]))
         r = rng.random()
-        mis = rng.normal(0, 0.03) if r < 0.85 else rng.uniform(0.12, 0.45) * rng.choice([-1.0, 1.0])
+        # mostly aligned with the curb, some at an angle (not so steep that a corner sticks
+        # into the travel lane)
+        mis = rng.normal(0, 0.03) if r < 0.85 else rng.uniform(0.08, 0.25) * rng.choice([-1.0, 1.0])
         if r > 0.97:
             mis += np.pi  # parked facing the other way
-        out.append({"pos": p + nn * rng.normal(0.0, 0.15), "heading": tan + mis, "dims": (ln, wd, ht)})
+        off = -abs(rng.normal(0.0, 0.15))  # off the strip's centre, towards the curb
+        out.append({"pos": p + nn * off, "heading": tan + mis, "dims": (ln, wd, ht)})
     for poly in rmap.driveways:  # some cars stand in driveways, across the curb
         if len(out) < n and rng.random() < 0.25:
             c = poly.mean(axis=0)
@@ -225,7 +228,8 @@ def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static
     parked = spawn_parked(rng, rmap, n_park, clear + ([plan.parked_slot] if plan.parked_slot else []))
     n_ped = max(0, n_bg - len(traffic) - len(cyclists) - len(parked) - n_other)
     movers = [plan.mover] + plan.designed + traffic + cyclists
-    sim = simulate(movers, rmap, gstates, draw_offsets(rng, [m.role for m in movers]))
+    sim = simulate(movers, rmap, gstates,
+                   draw_offsets(rng, [m.role for m in movers], np.array([m.length for m in movers])))
     n_mov = len(movers)
 
     # pedestrians: crossing where no SDC path and (at lights) no green runs over the crosswalk

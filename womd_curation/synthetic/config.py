@@ -40,8 +40,9 @@ class SyntheticConfig:
         num_scenarios: records in all.
         num_shards: files; scenarios are split contiguously across them.
         seed: dataset seed; scenario i depends only on (seed, i).
-        size: "small" (fast test scenes, ~20-40 tracks, ~60-140 KB) or "real" (WOMD-sized:
-            37-257 tracks, 200-650 map features with 10k-40k points, ~0.6-2.4 MB records).
+        size: "small" (fast test scenes: ~20 tracks, roads of 180-240 m, junction arms of
+            60-85 m, ~0.15-0.35 MB records) or "real" (WOMD-sized: 37-257 tracks, 200-650 map
+            features with 10k-40k points, ~0.6-2.4 MB records).
         static_share: share of scenarios whose SDC never moves (< 1 m over the track).
         gap_share: share of scenarios with validity gaps injected into the SDC track.
         layout_weights: relative weights of LAYOUTS (straight, curve, junction3, junction4).

@@ -9,7 +9,8 @@ d(s) = bias + a sin(2 pi s / lambda + phase) + cut * clip(kappa(s) * R_CUT, -1, 
   |heading change| over 8 s);
 - cut: inside a turn (kappa: signed path curvature, smoothed over ~12 m) the driver cuts the
   corner (cut > 0, towards the inside) or swings wide (cut < 0), fully where the turn radius
-  is at most R_CUT.
+  is at most R_CUT (left turns at LEFT_CUT of it: a left turner waiting in the junction
+  would otherwise stand in the oncoming lane).
 
 The SDC (an automated vehicle) keeps closer to the centreline than the other drivers (real
 WOMD egos: 0.10 m median for the SDC, 0.32 m for the other tracks to predict).
@@ -24,6 +25,7 @@ import numpy as np
 from womd_curation.synthetic import fmath as fm
 
 R_CUT = 15.0  # m
+LEFT_CUT = 0.3  # left turns cut less: the inside of a left turn is the oncoming traffic
 SMOOTH = 25  # grid points (of 0.5 m) of the curvature average
 
 
@@ -55,9 +57,10 @@ class Offsets:
     cut: np.ndarray
 
 
-def draw_offsets(rng: np.random.Generator, roles: list[str]) -> Offsets:
+def draw_offsets(rng: np.random.Generator, roles: list[str], lengths: np.ndarray) -> Offsets:
     """Offset parameters for movers of the given roles ("sdc", "cyclist", anything else a
-    vehicle)."""
+    vehicle) and lengths (n,) (m): trucks and buses (> 7 m) never swing wide (their boxes
+    would sweep the next lane)."""
     n = len(roles)
     st = [STYLES.get(r, STYLES["vehicle"]) for r in roles]
     sd = np.array([s.bias_sd for s in st])
@@ -69,6 +72,7 @@ def draw_offsets(rng: np.random.Generator, roles: list[str]) -> Offsets:
     wavenumber = 2 * np.pi / rng.uniform(40.0, 160.0, n)
     phase = rng.uniform(0.0, 2 * np.pi, n)
     cut = lo_c + (hi_c - lo_c) * rng.random(n)
+    cut = np.where(lengths > 7.0, np.maximum(cut, 0.0), cut)
     return Offsets(bias, amp, wavenumber, phase, cut)
 
 
@@ -80,7 +84,8 @@ def offsets(p: Offsets, s: np.ndarray, heading: np.ndarray, ds: float) -> np.nda
     h = SMOOTH // 2
     c = np.cumsum(np.pad(kappa, ((0, 0), (h + 1, h)), mode="edge"), axis=1)
     kappa = (c[:, SMOOTH:] - c[:, :-SMOOTH]) / SMOOTH
-    return d + p.cut[:, None] * np.clip(kappa * R_CUT, -1.0, 1.0)
+    turn = np.clip(kappa * R_CUT, -1.0, 1.0)
+    return d + p.cut[:, None] * np.where(turn > 0.0, LEFT_CUT * turn, turn)
 
 
 def shift(px: np.ndarray, py: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

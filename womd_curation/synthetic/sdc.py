@@ -283,9 +283,9 @@ def _plan_road(rng: np.random.Generator, rmap: RoadMap, maneuver: str) -> SdcPla
         s0 = float(rng.uniform(10.0, 0.3 * lane.length))
         m = _sdc_mover(rng, [a], s0, 0.0, float(rng.uniform(9.0, min(15.0, limit + 3.0))),
                        a_max=float(rng.uniform(1.3, 2.3)))
-        m.path = blend(rmap.parking[k], lane.raw, s0, s0 + float(rng.uniform(0.5, 3.0)),
-                       float(rng.uniform(12.0, 25.0)))[0]
-        slot = (k, s0 - m.length / 2 - 6.0, s0 + m.length / 2 + 6.0)
+        m.path, _, out = blend(rmap.parking[k], lane.raw, s0, s0 + float(rng.uniform(0.5, 3.0)),
+                               float(rng.uniform(12.0, 25.0)))
+        slot = (k, s0 - m.length / 2 - 6.0, out + 6.0)  # the strip is clear where it pulls out
     elif maneuver == "accelerate":
         m = _sdc_mover(rng, [a], s0, float(rng.uniform(0.3, 5.0)),
                        float(rng.uniform(11.0, min(17.0, limit + 4.0))), a_max=float(rng.uniform(1.3, 2.3)))

@@ -109,9 +109,9 @@ def spawn_curb(rng: np.random.Generator, rmap: RoadMap, n_max: int,
         if m.length > 7.0:
             continue
         if r < CURB_SHARE[0]:  # pulls out: standing at the curb, then into the lane
-            m.path, _, hi = blend(strip, lane.raw, s0, s0 + float(rng.uniform(1.0, 4.0)),
-                                  float(rng.uniform(12.0, 25.0)))
-            lo, hi, stand = s0 - 30.0, s0 + 9.1 * vt + 10.0, (s0 - m.length, s0 + m.length)
+            m.path, _, end = blend(strip, lane.raw, s0, s0 + float(rng.uniform(1.0, 4.0)),
+                                   float(rng.uniform(12.0, 25.0)))
+            lo, hi, stand = s0 - 30.0, s0 + 9.1 * vt + 10.0, (s0 - m.length, end)
         else:  # pulls in: drives in the lane, then into the strip and stops there
             m.v0 = vt
             dur = float(rng.uniform(15.0, 25.0))
