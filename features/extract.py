@@ -24,7 +24,9 @@ to the ego's current heading. Units: metres, m/s, radians. The array layout is
   future.
 - eval_* (scoring only, never model inputs; see features.schema): the selected agents'
   logged futures (valid steps only, no filling), the ego's box size, and the nearest
-  drivable lane and road-edge pieces for the off-road metric.
+  drivable lane and road-edge pieces for the off-road metric; the road edges with their
+  heights above the ego's ground (centre z minus half height at the current step; a
+  non-finite height counts as 0) and their pieces' ends.
 """
 
 from __future__ import annotations
@@ -61,7 +63,7 @@ def _subset(p: MapPolylines, keep: np.ndarray) -> MapPolylines:
     offsets = np.concatenate([[0], np.cumsum(ends - starts)]).astype(np.int64)
     src = np.repeat(starts - offsets[:-1], ends - starts) + np.arange(offsets[-1])
     return MapPolylines(p.features[idx], p.kind[idx], offsets, p.px[src], p.py[src],
-                        p.attributes[idx])
+                        p.attributes[idx], p.pz[src])
 
 
 def _chord_distance(points: np.ndarray, origin: np.ndarray) -> float:
@@ -73,15 +75,21 @@ def _chord_distance(points: np.ndarray, origin: np.ndarray) -> float:
     return float(np.sqrt((q * q).sum(-1)).min())
 
 
-def _eval_pieces(p: MapPolylines, origin: np.ndarray, num: int, config: FeatureConfig
-                 ) -> tuple[np.ndarray, float]:
-    """(the `num` nearest pieces' points (n, K, 2) world, the radius within which every
+def _eval_pieces(p: MapPolylines, origin: np.ndarray, num: int, config: FeatureConfig,
+                 heights: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """(the `num` nearest pieces' points (n, K, 2 or 3 with `heights`) world, their ends
+    (n, 2, 3), ends valid (n, 2) (zeros without `heights`), the radius within which every
     piece is among them: EVAL_ALL_M when all are)."""
-    pts, _, _ = p.nearest_pieces(origin, num + 1, config.points_per_polyline,
-                                 config.map_polyline_max_length_m)
+    k, length = config.points_per_polyline, config.map_polyline_max_length_m
+    if heights:
+        pts, ends, ends_valid = p.nearest_pieces_3d(origin, num + 1, k, length)
+    else:
+        pts, _, _ = p.nearest_pieces(origin, num + 1, k, length)
+        ends, ends_valid = np.zeros((len(pts), 2, 3)), np.zeros((len(pts), 2), bool)
     if len(pts) <= num:
-        return pts, EVAL_ALL_M
-    return pts[:num], max(0.0, _chord_distance(pts[num], origin) - RADIUS_MARGIN_M)
+        return pts, ends, ends_valid, EVAL_ALL_M
+    radius = max(0.0, _chord_distance(pts[num, :, :2], origin) - RADIUS_MARGIN_M)
+    return pts[:num], ends[:num], ends_valid[:num], radius
 
 
 @dataclass(frozen=True, eq=False)
@@ -241,12 +249,21 @@ def extract_sample(scenario: Scenario, ego_track_index: int, config: FeatureConf
     _eval_agents(out, t, sel, cur, h0, to_ego)
     out["eval_ego_size"][:] = (t.length[e, cur], t.width[e, cur])
     origin = np.array([x0, y0])
+    ground = float(t.z[e, cur]) - 0.5 * float(t.height[e, cur])
+    ground = ground if np.isfinite(ground) else 0.0
     for (name, num), poly, r in zip((("eval_lanes", EVAL_LANES), ("eval_road_edges",
                                      EVAL_ROAD_EDGES)), scene.eval_polylines, (0, 1)):
-        pts, radius = _eval_pieces(poly, origin, num, config)
-        if len(pts):
-            out[name][:len(pts)] = np.stack(to_ego(pts[..., 0], pts[..., 1]), axis=-1)
-            out[f"{name}_valid"][:len(pts)] = True
+        pts, ends, ends_valid, radius = _eval_pieces(poly, origin, num, config, heights=r == 1)
+        n = len(pts)
+        if n:
+            out[name][:n] = np.stack(to_ego(pts[..., 0], pts[..., 1]), axis=-1)
+            out[f"{name}_valid"][:n] = True
+        if r == 1 and n:
+            out["eval_road_edges_z"][:n] = pts[..., 2] - ground
+            ex, ey = to_ego(ends[..., 0], ends[..., 1])
+            out["eval_road_edges_ends"][:n] = np.where(
+                ends_valid[..., None], np.stack([ex, ey, ends[..., 2] - ground], -1), 0.0)
+            out["eval_road_edges_ends_valid"][:n] = ends_valid
         out["eval_map_radius"][r] = radius
 
     # Map.

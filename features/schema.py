@@ -38,7 +38,16 @@ guidance input** (models.inputs.SCENE_ARRAYS excludes them; tested):
 - ``eval_lanes`` (EVAL_LANES, K, 2), ``eval_lanes_valid``: the nearest drivable lane
   centreline pieces (lanes that are not bike lanes, split like ``map``), x, y; more of them
   than ``map`` holds, to cover the whole horizon. ``eval_road_edges`` (EVAL_ROAD_EDGES, K, 2),
-  ``eval_road_edges_valid``: the nearest road-edge pieces.
+  ``eval_road_edges_valid``: the nearest road-edge pieces, each in its polyline's direction
+  (WOMD draws road edges with the road on their left).
+- ``eval_road_edges_z`` (EVAL_ROAD_EDGES, K): each road-edge point's height above the ego's
+  ground at the current step (its box centre z minus half its height), m; it tells an
+  overpass from the ego's own road.
+- ``eval_road_edges_ends`` (EVAL_ROAD_EDGES, 2, 3), ``eval_road_edges_ends_valid``
+  (EVAL_ROAD_EDGES, 2): x, y and height (as ``eval_road_edges_z``) of the point one resampling
+  step before each piece's first point and after its last, on its polyline (wrapping around
+  a closed one; none before an open polyline's first piece or after its last): the
+  neighbouring segments the signed distance needs at a piece's end vertices.
 - ``eval_map_radius`` (2,): (lanes, road edges) every piece of that kind nearer to the ego
   than this is stored (EVAL_ALL_M when every piece of the scenario is), so a point farther
   than it may lie near a piece that is not stored.
@@ -52,8 +61,9 @@ import numpy as np
 
 from features.config import FUTURE_STEPS, HISTORY_STEPS, FeatureConfig
 
-SCHEMA_VERSION = 2
-"""1: the model inputs and the ego's future; 2: + the evaluation-only arrays."""
+SCHEMA_VERSION = 3
+"""1: the model inputs and the ego's future; 2: + the evaluation-only arrays; 3: + the
+road edges' heights and piece ends (the signed distance to road edges)."""
 
 EGO_CHANNELS = ("x", "y", "cos_heading", "sin_heading", "vx", "vy")
 AGENT_CHANNELS = ("x", "y", "vx", "vy", "cos_yaw", "sin_yaw", "length", "width",
@@ -125,6 +135,9 @@ def eval_arrays(config: FeatureConfig | None = None) -> tuple[ArraySpec, ...]:
         ArraySpec("eval_lanes_valid", (EVAL_LANES,), b),
         ArraySpec("eval_road_edges", (EVAL_ROAD_EDGES, k, 2), f32),
         ArraySpec("eval_road_edges_valid", (EVAL_ROAD_EDGES,), b),
+        ArraySpec("eval_road_edges_z", (EVAL_ROAD_EDGES, k), f32),
+        ArraySpec("eval_road_edges_ends", (EVAL_ROAD_EDGES, 2, 3), f32),
+        ArraySpec("eval_road_edges_ends_valid", (EVAL_ROAD_EDGES, 2), b),
         ArraySpec("eval_map_radius", (2,), f32),
     )
 

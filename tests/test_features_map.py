@@ -1,5 +1,5 @@
 """Map polylines on hand-built maps: resampling, splitting, degenerate input, selection,
-kinds and signals."""
+kinds and signals; the evaluation-only road edges' heights and piece ends."""
 
 from __future__ import annotations
 
@@ -147,3 +147,39 @@ def test_non_finite_points_and_states_are_skipped():
         assert not arr.dtype.kind == "f" or np.isfinite(arr).all()
     assert int(smp["map_valid"].sum()) == 1 and smp["map"][0, 0, 1] == 3.0
     assert int(smp["agents_valid"].sum()) == 1 and smp["agents"][0, 0] == 8.0
+
+
+def test_road_edge_heights_and_piece_ends():
+    """A 50 m road edge along y = -3 rising 0.1 m per m, cut into 3 pieces of 16.7 m, and a
+    closed 12 m x 4 m island (2 pieces of 16 m): each stored point carries its height above
+    the ego's ground (the ego's centre z 0 minus half its 1.5 m height), each piece's ends
+    the points one resampling step beyond it on its polyline (the neighbouring piece's
+    second / second-to-last point), none past an open edge's ends, wrapping on the island."""
+    edge = lane_points(-25, -3, 25, -3)
+    island = [(5, 5), (5, 9), (17, 9), (17, 5), (5, 5)]
+    sc = make_scenario([EGO], [(FeatureKind.ROAD_EDGE, 1, edge),
+                               (FeatureKind.ROAD_EDGE, 2, island)])
+    sc.map_features.points[:len(edge), 2] = (edge[:, 0] + 25) / 10
+    smp = extract_sample(sc, 0, FeatureConfig())
+    v = smp["eval_road_edges_valid"]
+    pts, z = smp["eval_road_edges"][v], smp["eval_road_edges_z"][v]
+    ends, ends_valid = smp["eval_road_edges_ends"][v], smp["eval_road_edges_ends_valid"][v]
+    assert len(pts) == 5
+    on_edge = np.abs(pts[:, 0, 1] + 3) < 1e-4
+    np.testing.assert_allclose(z[on_edge], (pts[on_edge, :, 0] + 25) / 10 + 0.75, atol=1e-4)
+    np.testing.assert_allclose(z[~on_edge], 0.75, atol=1e-6)
+    for group, closed in ((np.flatnonzero(on_edge), False), (np.flatnonzero(~on_edge), True)):
+        order = group[np.argsort(pts[group, 0, 0] if not closed else pts[group, 0, 1])]
+        n = len(order)
+        for i, j in enumerate(order):
+            prev, nxt = order[(i - 1) % n], order[(i + 1) % n]
+            has_prev, has_next = closed or i > 0, closed or i < n - 1
+            assert ends_valid[j].tolist() == [has_prev, has_next]
+            if has_prev:
+                np.testing.assert_allclose(ends[j, 0, :2], pts[prev, -2], atol=1e-4)
+                np.testing.assert_allclose(ends[j, 0, 2], z[prev, -2], atol=1e-4)
+            if has_next:
+                np.testing.assert_allclose(ends[j, 1, :2], pts[nxt, 1], atol=1e-4)
+                np.testing.assert_allclose(ends[j, 1, 2], z[nxt, 1], atol=1e-4)
+            if not has_prev:
+                assert (ends[j, 0] == 0).all()

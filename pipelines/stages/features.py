@@ -47,7 +47,7 @@ from womd_curation.framing import RawRecord
 from womd_curation.tfrecord import read_records, read_records_at
 
 STAGE = "features"
-SCHEMA_VERSION = 2  # 2: the sample store holds the evaluation-only arrays (features.schema)
+SCHEMA_VERSION = 3  # 2: the evaluation-only arrays (features.schema); 3: road-edge heights, ends
 STORE = "samples.zarr"
 INDEX_FILE = "index.parquet"
 # Largest uncompressed chunk: a chunk holds a multiple of samples_per_chunk samples.
