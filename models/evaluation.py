@@ -33,13 +33,16 @@ SAFETY_ARRAYS = tuple(n for n in EVAL_BATCH_ARRAYS if n not in EVAL_ARRAYS)
 SAFETY_METRICS = ("collision_rate", "collision_best", "offroad_rate", "offroad_best",
                   "collision_or_offroad_rate", "collision_or_offroad_best",
                   "uncomfortable_rate", "uncomfortable_best", "offroad_unknown",
+                  "offroad_lane_rate", "offroad_lane_best",
                   "max_lon_accel", "max_decel", "max_lat_accel", "max_lon_jerk", "max_jerk",
                   "agent_near_path")
-"""Per-sample safety columns (NaN without the evaluation-only arrays): the share of the K
-plans that collide / leave the road / do either (a plan doing both counted once) / exceed a
-comfort limit, whether the best-minADE plan does, the share of plan steps the map could not
-judge, the comfort peaks averaged over the K plans, and whether an agent comes within 10 m
-of the logged ego path (models.safety)."""
+"""Per-sample safety columns (NaN without the evaluation-only arrays of sample schema 3):
+the share of the K plans that collide / leave the road (a box corner beyond a road edge) /
+do either (a plan doing both counted once) / exceed a comfort limit, whether the
+best-minADE plan does, the share of plan steps the road edges could not judge, the rate and
+best-plan flag of off-road by lanes (farther than half a lane width from every drivable
+centreline or across an edge, the previous rule), the comfort peaks averaged over the K
+plans, and whether an agent comes within 10 m of the logged ego path (models.safety)."""
 Predict = Callable[[dict[str, Tensor], Mapping[str, np.ndarray], int], np.ndarray]
 
 
@@ -114,7 +117,8 @@ def safety_columns(pred: np.ndarray, arrays: Mapping[str, np.ndarray],
         pick = best_k[k][:, None]
         with np.errstate(invalid="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN comfort rows
-            plans = ("collision", "offroad", "collision_or_offroad", "uncomfortable")
+            plans = ("collision", "offroad", "collision_or_offroad", "uncomfortable",
+                     "offroad_lane")
             cols = {f"{n}_rate": first[n].mean(1) for n in plans}
             cols |= {f"{n}_best": np.take_along_axis(first[n], pick, 1)[:, 0] for n in plans}
             cols["offroad_unknown"] = first["offroad_unknown"].mean(1)

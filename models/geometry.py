@@ -2,11 +2,13 @@
 (`models.guidance`) and the closed-loop simulator: pure torch, ego frame, metres, seconds,
 radians, 10 Hz. Everything broadcasts over leading axes unless a docstring names them.
 
-- boxes: :func:`boxes_overlap` (separating-axis test), :func:`box_signed_distance`;
+- boxes: :func:`boxes_overlap` (separating-axis test), :func:`box_signed_distance`,
+  :func:`box_corners`;
 - segments and polylines: :func:`point_segment_distance`, :func:`segments_cross`,
   :func:`bounding_circles`, :func:`polyline_distance` (nearest valid polyline, measured only
   where a bounding circle comes near), :func:`step_crossings` (plan steps against polylines),
-  :func:`inside_convex` (points in a convex polygon);
+  :func:`inside_convex` (points in a convex polygon), :func:`edge_signed_distance` (the
+  signed distance to oriented road edges, the field's off-road definition);
 - motion: :func:`savgol_derivative` (Savitzky-Golay), :func:`motion_direction` and
   :func:`plan_heading` (heading from the smoothed velocity, held while slow),
   :func:`step_direction` (a differentiable direction of travel);
@@ -93,6 +95,18 @@ def box_signed_distance(points: Tensor, centre: Tensor, cos_sin: Tensor, half: T
     outside = (q.clamp(min=0).square().sum(-1) + 1e-12).sqrt()
     inside = q.max(dim=-1).values.clamp(max=0)
     return outside + inside
+
+
+def box_corners(centre: Tensor, direction: Tensor, size: Tensor) -> Tensor:
+    """(..., 4, 2) corners of oriented boxes: centre (..., 2), unit heading direction
+    (..., 2), size (..., 2) = (length, width); broadcastable. Order: front left, front right,
+    rear right, rear left."""
+    n = torch.stack([-direction[..., 1], direction[..., 0]], dim=-1)
+    along = (0.5 * size[..., :1] * direction)[..., None, :]
+    across = (0.5 * size[..., 1:] * n)[..., None, :]
+    s = torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]], dtype=centre.dtype,
+                     device=centre.device)
+    return centre[..., None, :] + s[:, :1] * along + s[:, 1:] * across
 
 
 # ---------------------------------------------------------------- segments and polylines
@@ -184,6 +198,112 @@ def step_crossings(plans: Tensor, polylines: Tensor, valid: Tensor) -> Tensor:
     return out.view(plans.shape[:-1])
 
 
+def _extended(lines: Tensor, valid: Tensor, before: tuple[Tensor, Tensor] | None,
+              after: tuple[Tensor, Tensor] | None) -> tuple[Tensor, Tensor]:
+    """(B, L, P + 2, 2) points and (B, L, P + 2) validity: each polyline between the point
+    before its first and the point after its last (invalid where not given)."""
+    none = (lines[:, :, 0], torch.zeros_like(valid[:, :, 0]))
+    (b, bv), (a, av) = before or none, after or none
+    pts = torch.cat([b[:, :, None], lines, a[:, :, None]], dim=2)
+    return pts, torch.cat([bv[:, :, None], valid, av[:, :, None]], dim=2)
+
+
+def _pair_signed(p: Tensor, seg_a: Tensor, seg_e: Tensor, seg_ok: Tensor, convex: Tensor,
+                 eps: float) -> Tensor:
+    """Signed distance (n,) of points p (n, 2) to their polylines' own segments, given the
+    extended segments seg_a, seg_e (n, P + 1, 2) (start, end - start; 0 and P are the
+    neighbours), their validity (n, P + 1) and the vertices' convexity (n, P); inf where
+    the polyline has no valid own segment."""
+    rel = p[:, None] - seg_a
+    t = (rel * seg_e).sum(-1) / (seg_e * seg_e).sum(-1).clamp(min=1e-12)
+    off = rel - t.clamp(0.0, 1.0)[..., None] * seg_e
+    dist = (off.square().sum(-1) + eps).sqrt() if eps else torch.linalg.vector_norm(off, dim=-1)
+    n = torch.sign(cross(rel, seg_e)).detach()                        # + starboard, off-road
+    own, prev, nxt = n[:, 1:-1], n[:, :-2], n[:, 2:]
+    before = torch.where(convex[:, :-1], torch.maximum(own, prev), torch.minimum(own, prev))
+    after = torch.where(convex[:, 1:], torch.maximum(own, nxt), torch.minimum(own, nxt))
+    tt = t[:, 1:-1]
+    sign = torch.where((tt < 0) & seg_ok[:, :-2], before,
+                       torch.where((tt > 1) & seg_ok[:, 2:], after, own))
+    d = torch.where(seg_ok[:, 1:-1], dist[:, 1:-1], torch.inf)
+    k = d.detach().argmin(dim=-1, keepdim=True)
+    return (sign.gather(1, k) * d.gather(1, k))[:, 0]
+
+
+def edge_signed_distance(points: Tensor, lines: Tensor, valid: Tensor,
+                         before: tuple[Tensor, Tensor] | None = None,
+                         after: tuple[Tensor, Tensor] | None = None, eps: float = 0.0,
+                         max_elements: int = 2 ** 21) -> Tensor:
+    """Signed distance (B, Q) of points (B, Q, 2) to the nearest oriented polyline (road
+    edges: the road on their left), the field's off-road definition (the Waymo sim-agents
+    metric's distance to road edges, re-implemented): positive off-road (starboard).
+
+    Args:
+        points: (B, Q, 2).
+        lines: (B, L, P, 2) polylines in their direction; valid (B, L, P) their usable
+            points (a segment needs both ends valid and a positive length).
+        before, after: optional ((B, L, 2) point, (B, L) valid): the point before each
+            polyline's first one / after its last (its continuation on a longer or closed
+            polyline), so that its end vertices are judged like inner ones.
+        eps: m^2 under the distances' square roots (a finite gradient at 0).
+        max_elements: bound on the (scene, point, polyline) pairs screened at once.
+
+    Per polyline: the distance to its nearest segment, signed by
+    sign(cross(point - start, end - start)); where the point projects before a segment's
+    start (after its end) and the segment before (after) it is valid, the sign is the
+    larger of the two segments' signs at a convex (left-turning) vertex, the smaller
+    otherwise. The polyline with the smallest |distance| wins (ties: the larger value).
+    NaN where no polyline has a valid segment. Differentiable in the points (the signs are
+    piecewise constant). The polylines are taken in the points' dtype.
+    """
+    lines = lines.to(points.dtype)
+    before = None if before is None else (before[0].to(points.dtype), before[1])
+    after = None if after is None else (after[0].to(points.dtype), after[1])
+    pts, ok = _extended(lines, valid, before, after)
+    seg_a, seg_e = pts[:, :, :-1], pts[:, :, 1:] - pts[:, :, :-1]           # (B, L, P+1, 2)
+    seg_ok = ok[:, :, :-1] & ok[:, :, 1:] & ((seg_e * seg_e).sum(-1) > 1e-12)
+    convex = cross(seg_e[:, :, :-1], seg_e[:, :, 1:]) > 0                  # (B, L, P)
+    own_ok = seg_ok[:, :, 1:-1]
+    used = torch.zeros_like(valid)
+    used[:, :, :-1] |= own_ok
+    used[:, :, 1:] |= own_ok
+    big = torch.finfo(lines.dtype).max / 4
+    lo = torch.where(used[..., None], lines, big).amin(dim=2)
+    hi = torch.where(used[..., None], lines, -big).amax(dim=2)
+    centre = torch.where(own_ok.any(-1)[..., None], 0.5 * (lo + hi), 0.0)   # (B, L, 2)
+    radius = torch.where(used, torch.linalg.vector_norm(lines - centre[:, :, None], dim=-1),
+                         0.0).amax(dim=-1)
+    has = own_ok.any(-1)                                                   # (B, L)
+    out = torch.full(points.shape[:2], torch.nan, dtype=points.dtype, device=points.device)
+    q_len, l_len = points.shape[1], lines.shape[1]
+    step = max(1, max_elements // max(1, q_len * l_len))
+    parts = []
+    for s0 in range(0, points.shape[0], step):
+        sl = slice(s0, s0 + step)
+        with torch.no_grad():
+            dc = torch.cdist(points[sl].detach(), centre[sl])                # (b, Q, L)
+            ub = torch.where(has[sl, None], dc + radius[sl, None], torch.inf).amin(-1)
+            cand = (dc - radius[sl, None] <= ub[..., None]) & has[sl, None]
+            b, q, line = cand.nonzero(as_tuple=True)
+        b = b + s0
+        if not b.numel():
+            continue
+        val = _pair_signed(points[b, q], seg_a[b, line], seg_e[b, line], seg_ok[b, line],
+                           convex[b, line], eps)
+        flat = b * q_len + q
+        best = torch.full((out.numel(),), torch.inf, dtype=val.dtype, device=val.device)
+        best = best.scatter_reduce(0, flat, val.detach().abs(), reduce="amin")
+        win = torch.where(val.detach().abs() == best[flat], val, -torch.inf)
+        parts.append((flat, win))
+    if not parts:
+        return out
+    flat = torch.cat([f for f, _ in parts])
+    win = torch.cat([w for _, w in parts])
+    res = torch.full((out.numel(),), -torch.inf, dtype=win.dtype, device=win.device)
+    res = res.scatter_reduce(0, flat, win, reduce="amax")
+    return torch.where(torch.isinf(res) & (res < 0), torch.nan, res).view(out.shape)
+
+
 def inside_convex(points: Tensor, hull: Tensor) -> Tensor:
     """(B, K, T) bool: points (B, K, T, 2) inside or on their scene's counter-clockwise
     convex polygon (B, H, 2) (padded by repeating a vertex); False for a polygon without
@@ -249,14 +369,15 @@ def plan_heading(plans: Tensor, min_motion_m: float = 0.05, history: Tensor | No
     """Heading of the direction of travel (B, K, T) of plans (B, K, T, 2): the direction of
     the Savitzky-Golay velocity (`window` steps, cubic) along `history` (B, H, 2) followed by
     the plan (without history: the origin, the current position, then the plan), so that
-    10 Hz jitter of a plan does not spin its box; a step slower than `min_motion_m` per
-    0.1 s keeps the last heading of a real motion (0 before any)."""
+    10 Hz jitter of a plan does not spin its box; a plan step slower than `min_motion_m`
+    per 0.1 s keeps the heading of the plan's last real motion, the current heading (0)
+    before any (a jitter of the logged history never sets it)."""
     if history is None:
         history = torch.zeros(plans.shape[0], 1, 2, dtype=plans.dtype, device=plans.device)
     series = torch.cat([history[:, None].expand(-1, plans.shape[1], -1, -1), plans], dim=-2)
     vel = savgol_derivative(series.movedim(-1, 0), window, 3, 1)
-    hx, hy = motion_direction(vel, min_motion_m)
-    return torch.atan2(hy, hx)[..., history.shape[1]:]
+    hx, hy = motion_direction(vel[..., history.shape[1]:], min_motion_m)
+    return torch.atan2(hy, hx)
 
 
 def step_direction(plans: Tensor, floor_m: float = 0.05) -> Tensor:

@@ -1,7 +1,9 @@
 """models.geometry, the one copy of the geometry the safety metrics and the guidance costs
 share: distances, crossings and convex polygons on hand-made values, the pruned nearest-piece
-queries against brute force, Savitzky-Golay derivatives of known polynomials, directions of
-travel, and one set of comfort limits for both users."""
+queries against brute force, the signed distance to oriented road edges (sides, ends, the
+vertex rule at convex and concave corners, pieces joined by their ends, closed polylines,
+invalid points, chunking, gradients), box corners, Savitzky-Golay derivatives of known
+polynomials, directions of travel, and one set of comfort limits for both users."""
 
 from __future__ import annotations
 
@@ -10,10 +12,10 @@ import math
 import pytest
 import torch
 
-from models.geometry import (ComfortLimits, box_signed_distance, inside_convex,
-                             plan_heading, point_segment_distance, polyline_distance,
-                             savgol_derivative, segments_cross, step_crossings,
-                             step_direction)
+from models.geometry import (ComfortLimits, box_corners, box_signed_distance,
+                             edge_signed_distance, inside_convex, plan_heading,
+                             point_segment_distance, polyline_distance, savgol_derivative,
+                             segments_cross, step_crossings, step_direction)
 from models.guidance import GuidanceConfig
 from models.safety import SafetyConfig
 
@@ -123,3 +125,115 @@ def test_one_set_of_comfort_limits_for_metrics_and_guidance():
     assert type(SafetyConfig().comfort) is type(GuidanceConfig().comfort_limits) is ComfortLimits
     assert (limits.min_lon_accel, limits.max_lon_accel, limits.max_abs_lat_accel,
             limits.max_abs_lon_jerk, limits.max_abs_jerk) == (-4.05, 2.40, 4.89, 4.13, 8.37)
+
+
+# ---------------------------------------------------------------- signed distance to road edges
+
+
+def _lines(*polylines) -> tuple[torch.Tensor, torch.Tensor]:
+    """(1, L, P, 2) polylines padded by repeating their last point, (1, L, P) valid."""
+    p = max(len(x) for x in polylines)
+    out = torch.zeros(1, len(polylines), p, 2, dtype=F64)
+    valid = torch.zeros(1, len(polylines), p, dtype=torch.bool)
+    for i, x in enumerate(polylines):
+        x = torch.tensor(x, dtype=F64)
+        out[0, i, :len(x)], out[0, i, len(x):] = x, x[-1]
+        valid[0, i, :len(x)] = True
+    return out, valid
+
+
+def _sd(points, lines, valid, **kw) -> list[float]:
+    return edge_signed_distance(torch.tensor([points], dtype=F64), lines, valid, **kw)[0].tolist()
+
+
+def test_signed_distance_is_positive_on_the_right_of_a_road_edge():
+    """An edge along +x (the road on its left, y > 0): 1 m left is -1, 1 m right +1; past
+    its ends the distance is to the end point, signed by its line."""
+    lines, valid = _lines([(-10.0, 0.0), (0.0, 0.0), (10.0, 0.0)])
+    got = _sd([(0.0, 1.0), (3.0, -1.0), (13.0, -4.0), (-13.0, 4.0)], lines, valid)
+    assert got == pytest.approx([-1.0, 1.0, 5.0, -5.0])
+    # reversed, the same points change sides
+    back, _ = _lines([(10.0, 0.0), (0.0, 0.0), (-10.0, 0.0)])
+    assert _sd([(0.0, 1.0), (3.0, -1.0)], back, valid) == pytest.approx([1.0, -1.0])
+
+
+LEFT = [(-10.0, 0.0), (-5.0, 0.0), (0.0, 0.0), (-4.33, 2.5), (-8.66, 5.0)]     # 150 deg left
+RIGHT = [(-10.0, 0.0), (-5.0, 0.0), (0.0, 0.0), (-4.33, -2.5), (-8.66, -5.0)]  # 150 deg right
+
+
+@pytest.mark.parametrize("corner, point, expected", [
+    (LEFT, (1.0, 1.0), math.sqrt(2.0)),       # beyond the tip of a sharp convex corner: off
+    (LEFT, (-5.0, 1.0), -1.0),                 # inside the corner (on the road)
+    (RIGHT, (1.0, -1.0), -math.sqrt(2.0)),    # beyond the tip of a concave corner: on the road
+    (RIGHT, (-5.0, -1.0), 1.0),                # inside the thin wedge: off the road
+])
+def test_the_vertex_rule_at_convex_and_concave_corners(corner, point, expected):
+    """Beyond the vertex, the two segments' sides disagree: the larger sign at a convex
+    (left-turning) vertex, the smaller at a concave one (the Waymo rule)."""
+    lines, valid = _lines(corner)
+    assert _sd([point], lines, valid) == pytest.approx([expected])
+
+
+@pytest.mark.parametrize("corner, point, expected", [(LEFT, (1.0, 1.0), math.sqrt(2.0)),
+                                                     (RIGHT, (1.0, -1.0), -math.sqrt(2.0))])
+def test_pieces_joined_by_their_ends_equal_the_whole_polyline(corner, point, expected):
+    """The corner cut into two pieces at its vertex: with each piece's neighbouring point
+    (before / after) the vertex is judged as in the whole polyline; without them the concave
+    corner's tip reads as off the road (each end alone follows its own segment)."""
+    lines, valid = _lines(corner[:3], corner[2:])
+    before = (torch.tensor([[[0.0, 0.0], list(corner[1])]], dtype=F64),
+              torch.tensor([[False, True]]))
+    after = (torch.tensor([[list(corner[3]), [0.0, 0.0]]], dtype=F64),
+             torch.tensor([[True, False]]))
+    assert _sd([point], lines, valid, before=before, after=after) == pytest.approx([expected])
+    alone = _sd([point], lines, valid)[0]
+    assert alone == pytest.approx(abs(expected))       # right only by chance at the convex one
+
+
+def test_a_closed_island_and_the_nearest_polyline_wins():
+    """A median island drawn clockwise (the road outside it on the left): inside is off the
+    road; a road edge farther away does not change the nearest one's verdict."""
+    island = [(0.0, 0.0), (0.0, 4.0), (10.0, 4.0), (10.0, 0.0), (0.0, 0.0)]
+    far = [(-50.0, -20.0), (50.0, -20.0)]
+    lines, valid = _lines(island, far)
+    before = (torch.tensor([[island[-2], [0.0, 0.0]]], dtype=F64), torch.tensor([[True, False]]))
+    after = (torch.tensor([[island[1], [0.0, 0.0]]], dtype=F64), torch.tensor([[True, False]]))
+    got = _sd([(5.0, 2.0), (5.0, -1.0), (-1.0, -1.0), (5.0, -19.0)], lines, valid,
+              before=before, after=after)
+    assert got == pytest.approx([2.0, -1.0, -math.sqrt(2.0), -1.0])
+
+
+def test_invalid_points_are_ignored_and_no_edge_is_nan():
+    """Points of another level (invalid) are not the edge: the road edge 1 m to the right is
+    measured, not the overpass's edge above it; without any valid segment the answer is NaN."""
+    lines, valid = _lines([(-10.0, -1.0), (10.0, -1.0)], [(-10.0, 0.5), (10.0, 0.5)])
+    assert _sd([(0.0, 0.0)], lines, valid) == pytest.approx([0.5])     # the overpass's
+    valid[0, 1] = False
+    assert _sd([(0.0, 0.0)], lines, valid) == pytest.approx([-1.0])
+    valid[0, 0, 1] = False                                  # one valid point: no segment
+    assert math.isnan(_sd([(0.0, 0.0)], lines, valid)[0])
+
+
+def test_signed_distance_matches_brute_force_in_chunks_and_has_a_gradient():
+    torch.manual_seed(0)
+    lines = torch.cumsum(torch.randn(3, 20, 6, 2, dtype=F64), dim=2) * 3.0
+    valid = torch.rand(3, 20, 6) < 0.9
+    points = torch.randn(3, 50, 2, dtype=F64) * 6.0
+    whole = edge_signed_distance(points, lines, valid)
+    chunked = edge_signed_distance(points, lines, valid, max_elements=1)
+    torch.testing.assert_close(whole, chunked)
+    for b in range(3):                                      # each polyline alone, brute force
+        alone = torch.stack([edge_signed_distance(points[b:b + 1], lines[b:b + 1, i:i + 1],
+                                                  valid[b:b + 1, i:i + 1])[0]
+                             for i in range(20)], dim=-1)                  # (50, 20)
+        alone = torch.where(alone.isnan(), torch.inf, alone)
+        pick = alone.abs().argmin(dim=-1, keepdim=True)
+        torch.testing.assert_close(whole[b], alone.gather(1, pick)[:, 0])
+    p = points[:1, :5].clone().requires_grad_(True)
+    torch.autograd.gradcheck(lambda x: edge_signed_distance(x, lines[:1], valid[:1], eps=1e-12),
+                             (p,))
+
+
+def test_box_corners():
+    c = box_corners(_t(1.0, 2.0), _t(0.0, 1.0), _t(4.0, 2.0))          # facing +y
+    assert c.tolist() == [[0.0, 4.0], [2.0, 4.0], [2.0, 0.0], [0.0, 0.0]]

@@ -1,8 +1,10 @@
 """models.safety on hand-built scenes: box overlap, near misses and rotation, collisions along
-a plan, off-road on a hand-made lane (distance, road-edge crossings on both sides of the
-rule, map coverage), collision or off-road counted once, comfort on known
-constant-acceleration and constant-turn plans; and the causality of the evaluation-only
-arrays: never a model input, changing them changes no prediction."""
+a plan, off-road by road edges (a box corner beyond an edge, the ego's width, an overpass
+above or below the road, map coverage), off-road by lanes on a hand-made lane (distance,
+road-edge crossings on both sides of the rule), collision or off-road counted once, comfort
+on known constant-acceleration and constant-turn plans, on a smooth drive with 10 Hz
+tracking noise and with a gap in the logged history; and the causality of the
+evaluation-only arrays: never a model input, changing them changes no prediction."""
 
 from __future__ import annotations
 
@@ -103,6 +105,9 @@ def _scene(b: int = 1, agents: int = 2, lanes: int = 12, edges: int = 2) -> dict
          "eval_lanes_valid": np.ones((b, lanes), bool),
          "eval_road_edges": np.zeros((b, edges, 10, 2), np.float32),
          "eval_road_edges_valid": np.zeros((b, edges), bool),
+         "eval_road_edges_z": np.zeros((b, edges, 10), np.float32),
+         "eval_road_edges_ends": np.zeros((b, edges, 2, 3), np.float32),
+         "eval_road_edges_ends_valid": np.zeros((b, edges, 2), bool),
          "eval_map_radius": np.full((b, 2), EVAL_ALL_M, np.float32)}
     hist_t = np.arange(-10, 1) * 0.1
     a["ego_history"][:, :, 0] = 10.0 * hist_t
@@ -110,11 +115,20 @@ def _scene(b: int = 1, agents: int = 2, lanes: int = 12, edges: int = 2) -> dict
     a["ego_history"][:, :, 4] = 10.0
     for i in range(lanes):
         a["eval_lanes"][:, i, :, 0] = np.linspace(-20 + 20 * i, 20 * i, 10)
-    # A wide road edge box far away makes the map's hull cover |y| <= 30 m along the lane.
-    a["eval_road_edges"][:, 0] = np.stack([np.linspace(-20, 220, 10), np.full(10, 30.0)], -1)
+    # Road edges far away (the road on their left) make the map's hull cover |y| <= 30 m.
+    a["eval_road_edges"][:, 0] = np.stack([np.linspace(220, -20, 10), np.full(10, 30.0)], -1)
     a["eval_road_edges"][:, 1] = np.stack([np.linspace(-20, 220, 10), np.full(10, -30.0)], -1)
     a["eval_road_edges_valid"][:] = True
     return a
+
+
+def _curbs(a: dict, left: float, right: float | None = None, first: int = 2) -> None:
+    """Road edges at y = left and y = -right (default: left) along the lane (slots first,
+    first + 1), the road between them (on each edge's left)."""
+    right = left if right is None else right
+    a["eval_road_edges"][:, first] = np.stack([np.linspace(220, -20, 10), np.full(10, left)], -1)
+    a["eval_road_edges"][:, first + 1] = np.stack([np.linspace(-20, 220, 10),
+                                                   np.full(10, -right)], -1)
 
 
 def _straight(v: float = 10.0, y: float = 0.0) -> np.ndarray:
@@ -176,18 +190,18 @@ def test_a_crossing_agent_collides_only_when_it_is_there():
 
 
 @pytest.mark.parametrize("y, off", [(1.80, False), (1.90, True), (-1.90, True)])
-def test_off_road_beyond_half_a_lane_width(y, off):
+def test_off_road_by_lanes_beyond_half_a_lane_width(y, off):
     plan = _straight(y=0.0)
     plan[0, 0, 40:, 1] = y                        # a sideways step after 4 s
     m = _metrics(plan, _scene())
-    assert bool(m["offroad"][0, 0]) is off and m["offroad_unknown"][0, 0] == 0
+    assert bool(m["offroad_lane"][0, 0]) is off and not m["offroad"][0, 0]
 
 
 def test_the_half_width_is_a_setting():
     plan = _straight(y=1.9)
-    assert _metrics(plan, _scene())["offroad"][0, 0]
+    assert _metrics(plan, _scene())["offroad_lane"][0, 0]
     assert not _metrics(plan, _scene(), config=SafetyConfig(lane_half_width_m=2.0))[
-        "offroad"][0, 0]
+        "offroad_lane"][0, 0]
 
 
 def test_crossing_a_road_edge_is_off_road_even_near_a_lane():
@@ -200,13 +214,13 @@ def test_crossing_a_road_edge_is_off_road_even_near_a_lane():
     for i in range(T):                            # drift to y = 3 m around x = 110 m
         plan[0, 0, i, 1] = np.clip((plan[0, 0, i, 0] - 105) / 10, 0, 1) * 3.0
     m = _metrics(plan, a)
-    assert m["offroad"][0, 0]                     # every point within 1.5 m of a lane
+    assert m["offroad_lane"][0, 0]                     # every point within 1.5 m of a lane
     a["eval_road_edges_valid"][0, 2] = False
-    assert not _metrics(plan, a)["offroad"][0, 0]
+    assert not _metrics(plan, a)["offroad_lane"][0, 0]
     # A plan on a centreline that crosses an edge (a lane cutting a curb corner) is on road.
     a["eval_road_edges_valid"][0, 2] = True
     a["eval_road_edges"][0, 2] = np.stack([np.full(10, 50.0), np.linspace(-1, 1, 10)], -1)
-    assert not _metrics(_straight(), a)["offroad"][0, 0]
+    assert not _metrics(_straight(), a)["offroad_lane"][0, 0]
 
 
 def _edge_across(a: dict, x: float, y0: float = -1.0, y1: float = 1.0) -> None:
@@ -228,9 +242,9 @@ def test_an_edge_crossing_counts_unless_both_step_ends_are_on_a_centreline(befor
     plan = _straight()
     plan[0, 0, :50, 1] = before                    # x = 1 .. 50 m
     plan[0, 0, 50:, 1] = after                     # x = 51 .. 80 m
-    assert bool(_metrics(plan, a)["offroad"][0, 0]) is off
+    assert bool(_metrics(plan, a)["offroad_lane"][0, 0]) is off
     a["eval_road_edges_valid"][0, 2] = False       # no edge: on the road
-    assert not _metrics(plan, a)["offroad"][0, 0]
+    assert not _metrics(plan, a)["offroad_lane"][0, 0]
 
 
 def test_the_first_step_measures_the_current_position():
@@ -241,18 +255,19 @@ def test_the_first_step_measures_the_current_position():
     a["eval_lanes"][..., 1] = -1.0
     _edge_across(a, 0.5, -1.5, 0.5)
     plan = _straight(y=-0.8)
-    assert _metrics(plan, a)["offroad"][0, 0]
+    assert _metrics(plan, a)["offroad_lane"][0, 0]
     a["eval_road_edges_valid"][0, 2] = False
-    assert not _metrics(plan, a)["offroad"][0, 0]
+    assert not _metrics(plan, a)["offroad_lane"][0, 0]
 
 
 def test_collision_or_offroad_counts_a_plan_doing_both_once():
-    """Plans: through a parked car then off the road (both), 3 m beside the lane (off-road
-    only), stopping short of the car (neither)."""
-    a = _scene()
+    """On a 7 m road: through a parked car then 3.5 m sideways, a box corner beyond the edge
+    (both); 3.5 m to the other side (off-road only); stopping short of the car (neither)."""
+    a = _scene(edges=4)
+    _curbs(a, 3.5)
     _park(a, 0, 30.0, 0.0)
     both = _straight()
-    both[0, 0, 40:, 1] = 1.9                       # past the car (hit at step 25), off-road
+    both[0, 0, 40:, 1] = 3.0                       # past the car (hit at step 25), off-road
     beside = _straight(y=-3.0)
     short = _straight()
     short[0, 0, 15:, 0] = short[0, 0, 14, 0]       # stops at x = 15 m
@@ -267,18 +282,53 @@ def test_collision_or_offroad_counts_a_plan_doing_both_once():
         assert cols["collision_or_offroad_rate"][0] == pytest.approx(2 / 3)   # not 3 / 3
         assert cols["collision_rate"][0] + cols["offroad_rate"][0] == pytest.approx(1.0)
         assert cols["collision_or_offroad_best"][0] == flag
-    assert {"collision_or_offroad_rate", "collision_or_offroad_best"} <= set(SAFETY_METRICS)
+        assert cols["offroad_lane_rate"][0] == pytest.approx(2 / 3)          # 3 m off the lane
+    assert {"collision_or_offroad_rate", "collision_or_offroad_best", "offroad_lane_rate",
+            "offroad_lane_best"} <= set(SAFETY_METRICS)
+
+
+@pytest.mark.parametrize("left, right, width, off", [
+    (1.10, 3.0, 2.0, False),   # the left corners 0.10 m inside the edge
+    (0.90, 3.0, 2.0, True),    # ... 0.10 m beyond it: the centre is still 0.9 m inside
+    (1.10, 3.0, 2.4, True),    # a wider ego reaches beyond it from the same place
+    (3.00, 0.90, 2.0, True),   # the other side
+])
+def test_off_road_is_a_box_corner_beyond_a_road_edge(left, right, width, off):
+    """The plan on the centreline (the lane rule never objects), road edges beside it."""
+    a = _scene(edges=4)
+    _curbs(a, left, right)
+    a["eval_ego_size"][:, 1] = width
+    m = _metrics(_straight(), a)
+    assert bool(m["offroad"][0, 0]) is off and m["offroad_unknown"][0, 0] == 0
+    assert not m["offroad_lane"][0, 0]
+
+
+@pytest.mark.parametrize("dz, max_dz, off", [(0.0, 3.0, True), (2.5, 3.0, True),
+                                             (6.0, 3.0, False), (-5.5, 3.0, False),
+                                             (6.0, 10.0, True)])
+def test_an_overpass_is_not_the_egos_road_edge(dz, max_dz, off):
+    """A road edge across the road at x = 50 m, the road before it (a dead end): the plan
+    through it is off the road unless that edge lies on another level (an overpass 6 m
+    above, a road 5.5 m below), i.e. farther than edge_max_dz_m from the ego's height."""
+    a = _scene(edges=3)
+    a["eval_road_edges"][0, 2] = np.stack([np.full(10, 50.0), np.linspace(-25, 25, 10)], -1)
+    a["eval_road_edges_z"][0, 2] = dz
+    m = _metrics(_straight(), a, config=SafetyConfig(edge_max_dz_m=max_dz))
+    assert bool(m["offroad"][0, 0]) is off
+    assert not m["offroad_lane"][0, 0]             # the lane rule never looks at heights?
 
 
 def test_plans_past_the_mapped_area_are_unknown_not_off_road():
-    plan = _straight(v=40.0)                      # to 320 m: the lane ends at 220 m
+    plan = _straight(v=40.0)                      # to 320 m: the map ends at 220 m
     m = _metrics(plan, _scene())
     assert not m["offroad"][0, 0]
     assert m["offroad_unknown"][0, 0] == pytest.approx(np.mean(40.0 * TIME > 220.0))
     a = _scene()
-    a["eval_map_radius"][0, 0] = 101.85           # only lanes nearer than this were stored
+    a["eval_map_radius"][0, 1] = 131.0            # only edges nearer than this were stored
     m = _metrics(_straight(), a)
-    assert m["offroad_unknown"][0, 0] == pytest.approx(np.mean(10.0 * TIME >= 100.0))
+    # a front corner (x + 2.25, +-1) and its nearest edge 29 m away must both be inside it
+    reach = np.hypot(10.0 * TIME + 2.25, 1.0) + 29.0
+    assert m["offroad_unknown"][0, 0] == pytest.approx(np.mean(reach >= 131.0))
 
 
 # ---------------------------------------------------------------- comfort
@@ -328,6 +378,70 @@ def test_lateral_acceleration_on_a_constant_turn(radius, bad):
     assert m["max_lat_accel"][0, 0] == pytest.approx(v * v / radius, rel=0.02)
     assert abs(m["max_lon_accel"][0, 0]) < 0.1
     assert bool(m["uncomfortable"][0, 0]) is bad   # limit 4.89 m/s^2
+
+
+def _ar1(rng: np.random.Generator, n: int, steps: int, phi: float = 0.4) -> np.ndarray:
+    """(n, steps) stationary AR(1) noise of unit variance."""
+    w = rng.standard_normal((n, steps))
+    e = np.zeros((n, steps))
+    e[:, 0] = w[:, 0]
+    for t in range(1, steps):
+        e[:, t] = phi * e[:, t - 1] + math.sqrt(1 - phi * phi) * w[:, t]
+    return e
+
+
+def test_tracking_noise_is_not_discomfort():
+    """A smooth 10 m/s drive as a real track gives it: 20 tracks with the calibrated 10 Hz
+    tracking noise of moving WOMD vehicles (womd_curation.synthetic.noise: AR(1), phi 0.4,
+    13.5 mm along / 3.4 mm across at the median track) at twice the median level (beyond
+    the real p90), history included. None is uncomfortable (the previous 9-step cubic
+    derivatives put jerks of 10-20 m/s^3 on them)."""
+    rng = np.random.default_rng(0)
+    n, steps = 20, 11 + T
+    t = np.arange(-10, T + 1) * 0.1
+    x = 10.0 * t + 2 * 0.0135 * _ar1(rng, n, steps)
+    y = 2 * 0.0034 * _ar1(rng, n, steps)
+    a = _scene(b=n)
+    a["ego_history"][:, :, 0], a["ego_history"][:, :, 1] = x[:, :11], y[:, :11]
+    plans = np.stack([x[:, 11:], y[:, 11:]], -1)[:, None]
+    m = _metrics(plans, a)
+    assert not m["uncomfortable"].any()
+    assert float(m["max_jerk"].max()) < 0.25 * 8.37 and float(m["max_lon_jerk"].max()) < 4.13 / 2
+
+
+def test_a_gap_in_the_logged_history_is_not_a_jerk():
+    """Accelerating at 2 m/s^2 with history steps 6-8 not logged (zeros in the store): the
+    gap is interpolated and the windows reading it do not count, so the jerks stay 0 (filled
+    from the current velocity it read as a jump of 0.04-0.16 m: a jerk of 4.95 m/s^3)."""
+    plan, a = _accelerating(2.0)
+    a["ego_history_valid"][0, 6:9] = False
+    a["ego_history"][0, 6:9] = 0.0
+    m = _metrics(plan, a)
+    assert m["max_jerk"][0, 0] == pytest.approx(0.0, abs=1e-4)
+    assert m["max_lon_jerk"][0, 0] == pytest.approx(0.0, abs=1e-4)
+    assert m["max_lon_accel"][0, 0] == pytest.approx(2.0, abs=1e-5)
+    assert not m["uncomfortable"][0, 0]
+
+
+def test_a_sudden_change_of_acceleration_is_a_jerk():
+    """From +2 to -3.5 m/s^2 within 0.3 s at 3 s: every acceleration is within its limits,
+    the longitudinal jerk (4.65 m/s^3 through the 1.4 s filter) is not."""
+    dt = 0.01
+    tt = np.arange(-1.0, 8.0 + 1e-9, dt)
+    acc = np.where(tt < 3.0, 2.0, 2.0 - 5.5 * np.clip((tt - 3.0) / 0.3, 0.0, 1.0))
+    v = 15.0 + np.cumsum(acc) * dt
+    x = np.cumsum(v) * dt
+    now = int(np.argmin(np.abs(tt)))
+    x, v = x - x[now], v - v[now] + 15.0
+    t = np.arange(-10, T + 1) * 0.1
+    a = _scene()
+    a["ego_history"][0, :, 0], a["ego_history"][0, :, 4] = np.interp(t[:11], tt, x), 15.0
+    plan = np.zeros((1, 1, T, 2))
+    plan[0, 0, :, 0] = np.interp(t[11:], tt, x)
+    m = _metrics(plan, a)
+    assert m["max_lon_accel"][0, 0] < 2.4 and m["max_decel"][0, 0] < 4.05
+    assert m["max_lon_jerk"][0, 0] == pytest.approx(4.65, abs=0.05)
+    assert m["uncomfortable"][0, 0]
 
 
 def test_a_plan_that_ignores_the_current_speed_is_uncomfortable():
@@ -384,6 +498,9 @@ def _with_eval(arrays: dict, seed: int) -> dict:
             "eval_lanes_valid": r.random((n, 8)) < 0.8,
             "eval_road_edges": r.normal(0, 30, (n, 4, 10, 2)).astype(np.float32),
             "eval_road_edges_valid": r.random((n, 4)) < 0.8,
+            "eval_road_edges_z": r.normal(0, 2, (n, 4, 10)).astype(np.float32),
+            "eval_road_edges_ends": r.normal(0, 30, (n, 4, 2, 3)).astype(np.float32),
+            "eval_road_edges_ends_valid": r.random((n, 4, 2)) < 0.5,
             "eval_map_radius": np.full((n, 2), EVAL_ALL_M, np.float32)}
     return out
 
