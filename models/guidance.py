@@ -9,8 +9,14 @@ only what a planner knows at the current step (the scene batch of `models.inputs
                 state (the store holds only the agents' current state, so no turn rate can be
                 estimated; yaw is held): sum over steps and agents of
                 relu(r + margin - signed distance)^2 * dt  [m^2 s]
-    offroad     the distance of each waypoint to the nearest drivable lane centreline segment
-                (lanes that are not bike lanes): sum of relu(d - half lane width)^2 * dt
+    offroad     the ego's box (its direction of travel, the config's length and width)
+                against the road edges of the scene's map (the safety metric's rule and
+                function, ``models.geometry.edge_signed_distance``): sum over the corners and
+                every 4th step of relu(signed distance + margin)^2 * dt; a scene whose map
+                holds no road edge (the lanes-only map of the paper's features config) uses
+                the lane rule instead, which ``offroad_rule = "lane"`` picks for every scene:
+                the distance of each waypoint to the nearest drivable lane centreline
+                (lanes that are not bike lanes), sum of relu(d - half lane width)^2 * dt
     route       the goal points (the planner's own goal input, the paper's **oracle**: the
                 logged future at the features config's goal offsets, route +1..+5 s or the
                 endpoint +8 s by default; :func:`goal_steps`): sum of
@@ -23,8 +29,10 @@ only what a planner knows at the current step (the scene batch of `models.inputs
 
 What each reads (scene batch <- store arrays, `models.inputs.scene_batch`): collision the
 agents' x, y, vx, vy, cos_yaw, sin_yaw, length, width and agents_valid (<- ``agents``,
-``agents_valid``: the current step); offroad the map's x, y, is_lane, type_code and
-map_valid (<- ``map``, ``map_valid``: the map, every stored polyline); comfort the ego's
+``agents_valid``: the current step); offroad the map's x, y, is_lane, is_road_edge,
+type_code and map_valid (<- ``map``, ``map_valid``: the map, every stored polyline; the
+road-edge pieces are chained where one's last point is the next one's first, so that
+their joints are judged as inner vertices); comfort the ego's
 x, y, vx, vy and ego_history_valid (<- ``ego_history*``: up to the current step); route
 goal, goal_valid (<- ``goal_route*`` or ``goal_endpoint*``: the oracle goal, taken from
 the logged future, as the model's own goal input is). Never the store's ``future*`` nor the
@@ -51,13 +59,10 @@ import torch
 from torch import Tensor
 
 from features.config import FUTURE_STEPS, FeatureConfig
-from features.extract import LANE_BIKE
-from features.schema import AGENT_CHANNELS, EGO_CHANNELS, MAP_CHANNELS
-from models.geometry import (DT, ComfortLimits, box_signed_distance, point_segment_distance,
-                             step_direction)
+from features.schema import AGENT_CHANNELS, EGO_CHANNELS
+from models.geometry import DT, ComfortLimits, box_signed_distance, step_direction
+from models.guidance_offroad import OFFROAD_RULES, EdgeOffroadCost, OffroadCost
 
-_MAP_XY = [MAP_CHANNELS.index("x"), MAP_CHANNELS.index("y")]
-_MAP_IS_LANE, _MAP_TYPE = MAP_CHANNELS.index("is_lane"), MAP_CHANNELS.index("type_code")
 _AGENT_XY = [AGENT_CHANNELS.index("x"), AGENT_CHANNELS.index("y")]
 _AGENT_V = [AGENT_CHANNELS.index("vx"), AGENT_CHANNELS.index("vy")]
 _AGENT_YAW = [AGENT_CHANNELS.index("cos_yaw"), AGENT_CHANNELS.index("sin_yaw")]
@@ -65,7 +70,6 @@ _AGENT_SIZE = [AGENT_CHANNELS.index("length"), AGENT_CHANNELS.index("width")]
 _EGO_XY = [EGO_CHANNELS.index("x"), EGO_CHANNELS.index("y")]
 _EGO_V = [EGO_CHANNELS.index("vx"), EGO_CHANNELS.index("vy")]
 _BIG = 1e6
-_SEG_EPS = 1e-12               # m^2 under the distances' square roots: finite gradients at 0
 
 
 class Cost(Protocol):
@@ -119,9 +123,15 @@ class GuidanceConfig:
     collision_margin_m: float = 0.3
     max_agents: int = 4
     half_lane_width_m: float = 1.5
+    offroad_rule: str = "road_edge"
+    offroad_margin_m: float = 0.3
     route_tolerance_m: float = 0.5
     comfort_limits: ComfortLimits = ComfortLimits()
     schedule: GuidanceSchedule = field(default_factory=GuidanceSchedule)
+
+    def __post_init__(self) -> None:
+        if self.offroad_rule not in OFFROAD_RULES:
+            raise ValueError(f"offroad_rule: one of {OFFROAD_RULES}, got {self.offroad_rule!r}")
 
     def scaled(self, scale: float) -> GuidanceConfig:
         return replace(self, scale=scale)
@@ -140,7 +150,11 @@ class GuidanceConfig:
         built = {
             "collision": lambda: CollisionCost(scene, self.ego_length_m, self.ego_width_m,
                                                self.collision_margin_m, self.max_agents),
-            "offroad": lambda: OffroadCost(scene, self.half_lane_width_m),
+            "offroad": lambda: (
+                EdgeOffroadCost(scene, self.ego_length_m, self.ego_width_m,
+                                self.offroad_margin_m, self.half_lane_width_m)
+                if self.offroad_rule == "road_edge"
+                else OffroadCost(scene, self.half_lane_width_m)),
             "route": lambda: RouteCost(scene, goal_indices, self.route_tolerance_m),
             "comfort": lambda: ComfortCost(scene, self.comfort_limits),
         }
@@ -227,82 +241,6 @@ class CollisionCost:
                                 cos_sin[bi, mi], half[bi, mi])            # (H, D)
         per_hit = pen.square().sum(dim=-1) * (DT * self.stride)
         return plans.new_zeros(b * k).index_add(0, bi * k + ki, per_hit).reshape(b, k)
-
-
-class OffroadCost:
-    """Distance beyond half a lane width from every drivable lane centreline.
-
-    Drivable: valid map polylines of the lane kind whose lane type is not a bike lane;
-    segments join consecutive points of a polyline. Cost per plan: sum over every `stride`-th
-    waypoint (0.8 s by default) of relu(distance to the nearest segment - half lane width)^2
-    * (stride dt), over the waypoints the stored map covers: inside the bounding box of the
-    scene's map points (grown by the half width), and, where the store kept its maximum of
-    polylines (the nearest ones), nearer the ego than the farthest kept one minus the half
-    width. A scene without a drivable lane costs 0.
-
-    The nearest segment is searched among the four beside the waypoint's nearest centreline
-    point of every other point (found without gradient by `torch.cdist`); with points at most
-    2.2 m apart (10 per <= 20 m piece), searched 4.4 m apart, this overestimates the distance
-    by at most sqrt(d^2 + 2.2^2) - d, and only where two lanes are about equally near.
-    """
-
-    def __init__(self, scene: Mapping[str, Tensor], half_lane_width_m: float = 1.75,
-                 stride: int = 8) -> None:
-        m = scene["map"]                                                  # (B, P, Q, 17)
-        b, p, q = m.shape[:3]
-        drivable = scene["map_valid"] & (m[..., 0, _MAP_IS_LANE] > 0.5) \
-            & (m[..., 0, _MAP_TYPE].round() != LANE_BIKE)                 # (B, P)
-        xy = m[..., _MAP_XY]
-        # Segment j of polyline i joins points j and j + 1; the last point of a polyline
-        # repeats itself (a zero-length segment), so each point n has segments n - 1 and n.
-        nxt = torch.cat([xy[:, :, 1:], xy[:, :, -1:]], dim=2)
-        self.a, self.b = xy.flatten(1, 2), nxt.flatten(1, 2)              # (B, P*Q, 2)
-        # the search looks at every other point: the segments beside the nearest one
-        # (2 on each side) hold the nearest segment along that polyline
-        self.q = q
-        self.points = torch.where(drivable[..., None, None], xy, _BIG)[:, :, ::2].flatten(1, 2)
-        self.has_lane = drivable.any(dim=1)                               # (B,)
-        self.half_width = half_lane_width_m
-        self.stride = stride
-        pts = xy.flatten(1, 2)
-        ok = scene["map_valid"][:, :, None].expand(-1, -1, q).flatten(1, 2)[..., None]
-        self.lo = torch.where(ok, pts, _BIG).amin(dim=1) - half_lane_width_m   # (B, 2)
-        self.hi = torch.where(ok, pts, -_BIG).amax(dim=1) + half_lane_width_m
-        near = xy.norm(dim=-1).amin(dim=-1)                               # (B, P)
-        far = torch.where(scene["map_valid"], near, 0.0).amax(dim=1)      # (B,)
-        full = scene["map_valid"].all(dim=1)
-        self.radius = torch.where(full, far - half_lane_width_m, torch.full_like(far, _BIG))
-
-    def covered(self, points: Tensor) -> Tensor:
-        """Whether the stored map covers points (B, ..., 2): (B, ...)."""
-        shape = (points.shape[0],) + (1,) * (points.ndim - 2)
-        lo, hi = self.lo.reshape(*shape, 2), self.hi.reshape(*shape, 2)
-        inside = ((points >= lo) & (points <= hi)).all(dim=-1)
-        return inside & (points.norm(dim=-1) < self.radius.reshape(shape))
-
-    def distance(self, plans: Tensor) -> Tensor:
-        """Distance (B, K, T) of each waypoint of plans (B, K, T, 2) to the nearest drivable
-        centreline segment (see the class docstring); _BIG without a drivable lane."""
-        b, k, t = plans.shape[:3]
-        flat = plans.reshape(b, k * t, 2)
-        with torch.no_grad():
-            near = torch.cdist(flat.to(self.points.dtype), self.points).argmin(dim=-1)
-            per = (self.q + 1) // 2                                       # searched per polyline
-            line, j = near // per, 2 * (near % per)                       # point j of polyline
-            offsets = torch.arange(-2, 2, device=plans.device)
-            j = (j[..., None] + offsets).clamp(0, self.q - 1)            # segments j-2 .. j+1
-            seg = line[..., None] * self.q + j                            # (B, K*T, 4)
-        rows = torch.arange(b, device=plans.device)[:, None, None]
-        a, e = self.a[rows, seg], self.b[rows, seg]                       # (B, K*T, 2C, 2)
-        d = point_segment_distance(flat[:, :, None], a, e, _SEG_EPS).amin(dim=-1)
-        d = torch.where(self.has_lane[:, None], d, torch.full_like(d, _BIG))
-        return d.reshape(b, k, t)
-
-    def __call__(self, plans: Tensor) -> Tensor:
-        plans = plans[:, :, self.stride - 1::self.stride]                 # (B, K, T', 2)
-        excess = (self.distance(plans) - self.half_width).clamp(min=0)
-        excess = excess * (self.covered(plans) & self.has_lane[:, None, None])
-        return excess.square().sum(dim=-1) * (DT * self.stride)
 
 
 def goal_steps(goal: str, features: FeatureConfig) -> tuple[int, ...]:

@@ -22,8 +22,10 @@ from latent.torch_codec import TorchTrajectoryCodec
 from features.config import FeatureConfig
 from features.schema import sample_arrays
 from models.evaluation import diffusion_predict
-from models.guidance import (DT, CollisionCost, ComfortCost, GuidanceConfig, GuidanceSchedule,
-                             OffroadCost, RouteCost, goal_steps, kinematics, total_cost)
+from models.guidance import (DT, CollisionCost, ComfortCost, EdgeOffroadCost, GuidanceConfig,
+                             GuidanceSchedule, OffroadCost, RouteCost, goal_steps, kinematics,
+                             total_cost)
+from models.guidance_offroad import chained_ends
 from models.inputs import input_statistics, scene_batch
 from models.networks import LatentDiffusion
 from models.planner import Planner
@@ -35,20 +37,25 @@ F64 = torch.float64
 T = torch.arange(1, 81, dtype=F64) * DT
 
 
-def _scene(agents=(), lanes=(), goal=None, v0=(10.0, 0.0)) -> dict[str, torch.Tensor]:
+def _scene(agents=(), lanes=(), goal=None, v0=(10.0, 0.0), edges=()) -> dict[str, torch.Tensor]:
     """One scene: agents as (x, y, vx, vy, yaw, length, width); lanes as ((x0, y0), (x1, y1),
-    lane type) straight polylines of 10 points (and one empty slot: the store kept every lane);
-    goal (G, 2); the ego moving at v0 (ego frame)."""
+    lane type) straight polylines of 10 points, then road edges as (points (10, 2)) (and one
+    empty slot: the store kept every polyline); goal (G, 2); the ego moving at v0 (ego
+    frame)."""
     a = torch.zeros(1, max(1, len(agents)), 11, dtype=F64)
     for i, (x, y, vx, vy, yaw, length, width) in enumerate(agents):
         a[0, i, :8] = torch.tensor([x, y, vx, vy, np.cos(yaw), np.sin(yaw), length, width])
-    m = torch.zeros(1, len(lanes) + 1, 10, 17, dtype=F64)
+    m = torch.zeros(1, len(lanes) + len(edges) + 1, 10, 17, dtype=F64)
     for i, (p0, p1, lane_type) in enumerate(lanes):
         s = torch.linspace(0, 1, 10, dtype=F64)[:, None]
         m[0, i, :, :2] = torch.tensor(p0, dtype=F64) + s * (torch.tensor(p1, dtype=F64)
                                                              - torch.tensor(p0, dtype=F64))
         m[0, i, :, 4] = 1.0
         m[0, i, :, 11] = lane_type
+    for j, pts in enumerate(edges):
+        m[0, len(lanes) + j, :, :2] = torch.as_tensor(np.asarray(pts), dtype=F64)
+        m[0, len(lanes) + j, :, 6] = 1.0                         # is_road_edge
+        m[0, len(lanes) + j, :, 11] = 1                          # ROAD_EDGE_BOUNDARY
     hist = torch.zeros(1, 11, 6, dtype=F64)
     steps = torch.arange(-10, 1, dtype=F64) * DT
     hist[0, :, 0] = steps * v0[0]
@@ -56,7 +63,7 @@ def _scene(agents=(), lanes=(), goal=None, v0=(10.0, 0.0)) -> dict[str, torch.Te
     hist[0, :, 4:6] = torch.tensor(v0, dtype=F64)
     g = torch.zeros(1, 5, 2, dtype=F64) if goal is None else torch.as_tensor(goal, dtype=F64)[None]
     return {"agents": a, "agents_valid": torch.tensor([[True] * len(agents) or [False]]),
-            "map": m, "map_valid": torch.tensor([[True] * len(lanes) + [False]]),
+            "map": m, "map_valid": torch.tensor([[True] * (len(lanes) + len(edges)) + [False]]),
             "goal": g, "goal_valid": torch.ones(g.shape[:2], dtype=torch.bool),
             "ego_history": hist, "ego_history_valid": torch.ones(1, 11, dtype=torch.bool)}
 
@@ -141,6 +148,49 @@ def test_offroad_value_and_gradient_off_the_lane():
     assert float(OffroadCost(_scene(lanes=[((-10.0, 3.0), (100.0, 3.0), 3)]))(off)) == 0.0
 
 
+def _edge(x0: float, x1: float, y: float) -> np.ndarray:
+    """A straight road edge of 10 points from (x0, y) to (x1, y)."""
+    return np.stack([np.linspace(x0, x1, 10), np.full(10, y)], -1)
+
+
+ROAD = [_edge(120.0, -10.0, 3.5), _edge(-10.0, 120.0, -3.5)]   # a 7 m road, on each's left
+
+
+def test_edge_offroad_value_and_gradient_beyond_a_road_edge():
+    """The 4.8 x 2 m box 2.8 m left of the centre of a 7 m road: its left corners 0.3 m
+    beyond the edge, (0.3 + 0.3 margin)^2 each at each 4th step; on the centre, 0."""
+    scene = _scene(edges=ROAD)
+    cost = EdgeOffroadCost(scene, 4.8, 2.0, margin_m=0.3)
+    assert float(cost(_straight(8.0))) == 0.0
+    off = _straight(8.0, y=2.8)
+    assert float(cost(off)) == pytest.approx(20 * 2 * 0.6 ** 2 * 4 * DT, rel=1e-9)
+    g = _grad(cost, off)
+    assert (g[0, 0, 3::4, 1] > 0).all() and float(g[0, 0, :, 0].abs().max()) < 1e-9
+    torch.testing.assert_close(g[0, 0, 3::4, 1], torch.full((20,), 2 * 2 * 0.6 * 4 * DT,
+                                                            dtype=F64))
+    torch.autograd.gradcheck(lambda p: cost(p), (off + 0.013).requires_grad_(True))
+    # beyond the mapped area (past the edges' end at x = 120 m) nothing is judged
+    assert float(cost(off + torch.tensor([130.0, 0.0], dtype=F64))) == 0.0
+
+
+def test_edge_offroad_without_edges_is_the_lane_rule_and_pieces_are_chained():
+    """A lanes-only map (the paper's features config) takes the lane cost; road-edge pieces
+    that share an end point are chained (each knows the other's neighbouring point)."""
+    lanes = [((-10.0, 0.0), (100.0, 0.0), 2), ((-10.0, 3.0), (100.0, 3.0), 3)]
+    off = _straight(8.0, y=3.0)
+    lanes_only = _scene(lanes=lanes)
+    lane_cost = float(OffroadCost(lanes_only, 1.75)(off))
+    assert lane_cost > 0
+    assert float(EdgeOffroadCost(lanes_only, half_lane_width_m=1.75)(off)) == lane_cost
+    pieces = _scene(edges=[_edge(-10.0, 40.0, -3.5), _edge(40.0, 120.0, -3.5)])
+    lines = pieces["map"][..., :2]
+    valid = pieces["map_valid"]
+    (before, bv), (after, av) = chained_ends(lines, valid)
+    assert bv[0].tolist() == [False, True, False] and av[0].tolist() == [True, False, False]
+    torch.testing.assert_close(after[0, 0], lines[0, 1, 1])
+    torch.testing.assert_close(before[0, 1], lines[0, 0, -2])
+
+
 def test_route_value_and_gradient():
     goal = torch.stack([8.0 * T[[9, 19, 29, 39, 49]], torch.zeros(5, dtype=F64)], -1)
     cost = RouteCost(_scene(goal=goal), goal_steps("route", FeatureConfig()), tolerance_m=0.5)
@@ -187,7 +237,9 @@ def test_a_model_without_a_goal_gets_no_route_cost(toy):
     scene = scene_batch(arrays, slice(None), "none")
     assert _route_terms(scene, "none", FeatureConfig()) == []
     assert [type(c) for c, _ in GuidanceConfig().terms(scene, goal_steps("none", FeatureConfig()))
-            ] == [CollisionCost, OffroadCost, ComfortCost]
+            ] == [CollisionCost, EdgeOffroadCost, ComfortCost]
+    lanes = GuidanceConfig(offroad_rule="lane").terms(scene, goal_steps("none", FeatureConfig()))
+    assert [type(c) for c, _ in lanes] == [CollisionCost, OffroadCost, ComfortCost]
     route_only = GuidanceConfig(collision=0.0, offroad=0.0, route=1.0, comfort=0.0)
     guided = diffusion_predict(planner, 3, 8, seed=0, guidance=route_only, goal="none",
                                features=FeatureConfig())(batch, arrays, 0)
@@ -328,7 +380,7 @@ def test_guided_predictions_ignore_the_ground_truth_and_the_eval_arrays(toy):
     plain = diffusion_predict(planner, 3, 8, seed=0)(batch, base, 0)
     one, two = _with_truth(base, plain, seed=0), _with_truth(base, plain, seed=1)
     truth = [n for n in one if n.startswith(("future", "eval_"))]
-    assert len(truth) == 12 and all(not np.array_equal(one[n], two[n]) for n in truth)
+    assert len(truth) == 15 and all(not np.array_equal(one[n], two[n]) for n in truth)
     guidance = GuidanceConfig(collision=1.0, offroad=1.0, route=1.0, comfort=1.0, scale=4.0)
     predict = diffusion_predict(planner, 3, 8, seed=0, guidance=guidance,
                                 features=FeatureConfig())
