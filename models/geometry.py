@@ -208,16 +208,35 @@ def _extended(lines: Tensor, valid: Tensor, before: tuple[Tensor, Tensor] | None
     return pts, torch.cat([bv[:, :, None], valid, av[:, :, None]], dim=2)
 
 
+def _dot(u: Tensor, v: Tensor) -> Tensor:
+    """Dot product (...) of 2-d vectors u, v (..., 2) (faster than a sum over 2)."""
+    return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1]
+
+
+def _projection(p: Tensor, seg_a: Tensor, seg_e: Tensor, eps: float = 0.0
+                ) -> tuple[Tensor, Tensor, Tensor]:
+    """(relative position p - a, projection parameter t, distance) of points p (..., 2) to
+    segments a, a + e (..., S, 2), each (..., S) but the first (..., S, 2)."""
+    rel = p[..., None, :] - seg_a
+    t = _dot(rel, seg_e) / _dot(seg_e, seg_e).clamp(min=1e-12)
+    off = rel - t.clamp(0.0, 1.0)[..., None] * seg_e
+    return rel, t, (_dot(off, off) + eps).sqrt()
+
+
+def _pair_distance(p: Tensor, seg_a: Tensor, seg_e: Tensor, seg_ok: Tensor) -> Tensor:
+    """Distance (...) of points p (..., 2) to their polylines' own valid segments (extended
+    segments (..., P + 1, 2) as in :func:`_pair_signed`); inf without one."""
+    _, _, d = _projection(p, seg_a, seg_e)
+    return torch.where(seg_ok, d, torch.inf)[..., 1:-1].amin(dim=-1)
+
+
 def _pair_signed(p: Tensor, seg_a: Tensor, seg_e: Tensor, seg_ok: Tensor, convex: Tensor,
                  eps: float) -> Tensor:
     """Signed distance (n,) of points p (n, 2) to their polylines' own segments, given the
     extended segments seg_a, seg_e (n, P + 1, 2) (start, end - start; 0 and P are the
     neighbours), their validity (n, P + 1) and the vertices' convexity (n, P); inf where
     the polyline has no valid own segment."""
-    rel = p[:, None] - seg_a
-    t = (rel * seg_e).sum(-1) / (seg_e * seg_e).sum(-1).clamp(min=1e-12)
-    off = rel - t.clamp(0.0, 1.0)[..., None] * seg_e
-    dist = (off.square().sum(-1) + eps).sqrt() if eps else torch.linalg.vector_norm(off, dim=-1)
+    rel, t, dist = _projection(p, seg_a, seg_e, eps)
     n = torch.sign(cross(rel, seg_e)).detach()                        # + starboard, off-road
     own, prev, nxt = n[:, 1:-1], n[:, :-2], n[:, 2:]
     before = torch.where(convex[:, :-1], torch.maximum(own, prev), torch.minimum(own, prev))
@@ -261,7 +280,7 @@ def edge_signed_distance(points: Tensor, lines: Tensor, valid: Tensor,
     after = None if after is None else (after[0].to(points.dtype), after[1])
     pts, ok = _extended(lines, valid, before, after)
     seg_a, seg_e = pts[:, :, :-1], pts[:, :, 1:] - pts[:, :, :-1]           # (B, L, P+1, 2)
-    seg_ok = ok[:, :, :-1] & ok[:, :, 1:] & ((seg_e * seg_e).sum(-1) > 1e-12)
+    seg_ok = ok[:, :, :-1] & ok[:, :, 1:] & (_dot(seg_e, seg_e) > 1e-12)
     convex = cross(seg_e[:, :, :-1], seg_e[:, :, 1:]) > 0                  # (B, L, P)
     own_ok = seg_ok[:, :, 1:-1]
     used = torch.zeros_like(valid)
@@ -281,8 +300,13 @@ def edge_signed_distance(points: Tensor, lines: Tensor, valid: Tensor,
     for s0 in range(0, points.shape[0], step):
         sl = slice(s0, s0 + step)
         with torch.no_grad():
-            dc = torch.cdist(points[sl].detach(), centre[sl])                # (b, Q, L)
-            ub = torch.where(has[sl, None], dc + radius[sl, None], torch.inf).amin(-1)
+            dc = torch.where(has[sl, None], torch.cdist(points[sl].detach(), centre[sl]),
+                             torch.inf)                                      # (b, Q, L)
+            # an upper bound: the distance to the polyline whose centre is nearest
+            first = dc.argmin(-1)                                            # (b, Q)
+            bi = torch.arange(first.shape[0], device=first.device)[:, None].expand_as(first)
+            ub = _pair_distance(points[sl].detach(), seg_a[sl][bi, first],
+                                seg_e[sl][bi, first], seg_ok[sl][bi, first])  # (b, Q)
             cand = (dc - radius[sl, None] <= ub[..., None]) & has[sl, None]
             b, q, line = cand.nonzero(as_tuple=True)
         b = b + s0
