@@ -82,7 +82,8 @@ def main() -> int:
     from pipelines.artifacts.transfer import pull, push
 
     fsspec.filesystem("s3").mkdir(BUCKET)
-    tmp = Path(tempfile.mkdtemp(prefix="bench_transfer_"))
+    scratch = tempfile.TemporaryDirectory(prefix="bench_transfer_")
+    tmp = Path(scratch.name)
     store = _features_store(args, tmp)
     m = store.latest("features")
     local = store.path("features", m.fingerprint)
@@ -139,6 +140,7 @@ def main() -> int:
         print(f"| {key} | {here[key]:.3f} | {there[key]:.3f} | {there[key] / here[key]:.1f}x "
               f"| {rate} |")
     srv.close()
+    scratch.cleanup()
     return 0
 
 

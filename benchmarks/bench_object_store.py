@@ -63,7 +63,8 @@ def main() -> int:
     from womd_curation.synthetic import SyntheticConfig, generate_shards
     from womd_curation.tfrecord import read_records
 
-    tmp = Path(tempfile.mkdtemp(prefix="bench_object_store_"))
+    scratch = tempfile.TemporaryDirectory(prefix="bench_object_store_")
+    tmp = Path(scratch.name)
     shards = generate_shards(tmp / "in" / "training", SyntheticConfig(
         num_scenarios=args.scenarios, num_shards=args.shards, seed=1, size="real"))
     fs = fsspec.filesystem("s3")
@@ -127,6 +128,7 @@ def main() -> int:
     print(f"cache hit on the bucket:  {hit_gets} object GETs, {hit_bytes} object bytes read, "
           f"{t_hit:.2f} s")
     srv.close()
+    scratch.cleanup()
     return 0
 
 

@@ -58,7 +58,8 @@ def main() -> int:
                 parallel["t"] += time.perf_counter() - t0
         return wrapper
 
-    tmp = Path(tempfile.mkdtemp(prefix="bench_scaleout_"))
+    scratch = tempfile.TemporaryDirectory(prefix="bench_scaleout_")
+    tmp = Path(scratch.name)
     shards = generate_shards(tmp / "in" / "training", SyntheticConfig(
         num_scenarios=args.scenarios, num_shards=args.shards, seed=1, size=args.size))
     mb = sum(p.stat().st_size for p in shards) / 1e6
@@ -67,6 +68,7 @@ def main() -> int:
                              (execution, "map_tasks")):
             patches.enter_context(mock.patch.object(module, name, timed(getattr(module, name))))
         results = _runs(args, tmp, cli, parallel)
+    scratch.cleanup()
     _report(args, mb, results)
     return 0
 
