@@ -106,8 +106,8 @@ CASES: dict[str, Case] = {          # "SCRIPT" or "SCRIPT (what)": a case of SCR
         ((r"^stage +workers +wall s +parallel s", 1),
          (r"^(curate|features|both) +1 +[\d.]+ +[\d.]+ +-?[\d.]+ +-?[\d.]+% +1\.00x$", 3))),
     "bench_stages.py": Case(
-        ("--scenarios-per-shard", "2", "--shards", "2", "--repeats", "1", "--per-core-only"),
-        ((r"^4 records; per scenario", 1), (r"^  (tracks|map features|map points) +\d+", 3),
+        ("--scenarios-per-shard", "3", "--shards", "2", "--repeats", "1", "--per-core-only"),
+        ((r"^6 records; per scenario", 1), (r"^  (tracks|map features|map points) +\d+", 3),
          (r"^curate: read \+ CRC \+ decode \+ filters +\d+$", 1),
          (r"^features: read \+ decode \+ extract \(kept\) +\d+$", 1))),
     "bench_train_ddp.py": Case(     # the 2-rank run only: each run is a new interpreter
@@ -156,7 +156,7 @@ CASES: dict[str, Case] = {          # "SCRIPT" or "SCRIPT (what)": a case of SCR
         ((r"^\| method \| collision \| best collides \| off-road \|", 1),
          (row("(ground truth|constant velocity)", 10), 2),
          (row(r"(BC-MLP \(route\)|diffusion \((route|endpoint)\)) \[\w+\]", 10), 3),
-         (r"^\d+ of 4 samples have an agent within 10 m", 1)),
+         (r"^\d+ of \d+ samples have an agent within 10 m", 1)),
         files=("{tmp}/safety.json",), chain=True),
     "study_planner.py": Case(
         ("--artifacts", "{art}", "--steps", "2", "--only", "demo", "--samplers", "N=20",
