@@ -47,7 +47,8 @@ def _floor(arrays: dict[str, np.ndarray], config: SafetyConfig = SafetyConfig()
 
 @pytest.fixture(scope="module")
 def real() -> tuple[dict[str, np.ndarray], list[tuple[str, int]]]:
-    paths = [SAMPLES / "motion_data_one_scenario.tfrecord", *sorted(SCENARIONET.glob("*.tfrecord"))]
+    paths = [SAMPLES / "motion_data_one_scenario.tfrecord",
+             *sorted(SCENARIONET.glob("*.tfrecord"))]
     if not all(p.exists() for p in paths) or len(paths) < 5:
         pytest.skip(f"the real WOMD samples are not at {SAMPLES} (see its README.md)")
     samples, who = [], []
