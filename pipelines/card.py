@@ -44,7 +44,13 @@ _UNITS = {
                                   "rad",
     "eval_ego_size": "scoring only: the ego's (length, width) in m",
     "eval_lanes": "scoring only: nearest drivable lane-centreline pieces, (x, y) in m",
-    "eval_road_edges": "scoring only: nearest road-edge pieces, (x, y) in m",
+    "eval_road_edges": "scoring only: nearest road-edge pieces, (x, y) in m, the road on "
+                       "their left",
+    "eval_road_edges_z": "scoring only: each road-edge point's height above the ego's ground "
+                         "(centre z minus half its height, current step), m",
+    "eval_road_edges_ends": "scoring only: (x, y, height) of the point before each road-edge "
+                            "piece and after it on its polyline, m",
+    "eval_road_edges_ends_valid": "scoring only: whether that point exists",
     "eval_map_radius": "scoring only: (lanes, road edges) every piece nearer than this (m) "
                        "is stored",
 }

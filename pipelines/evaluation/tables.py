@@ -58,6 +58,7 @@ def experiment_tables(experiments: dict[str, list[str]], runs: dict[str, dict],
 
 SAFETY_COLUMNS = (("collision_rate", "collision"), ("collision_best", "best plan collides"),
                   ("offroad_rate", "off-road"), ("offroad_best", "best plan off-road"),
+                  ("offroad_lane_rate", "off-road by lanes"),
                   ("collision_or_offroad_rate", "collision or off-road"),
                   ("collision_or_offroad_best", "best plan collides or off-road"),
                   ("uncomfortable_rate", "uncomfortable"),
