@@ -218,7 +218,7 @@ def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static
         gstates = np.zeros((0, NUM_STEPS), dtype=np.int64)
     n_bg = max(0, n_tracks - 1 - len(plan.designed))
     n_cyc, n_other = int(rng.binomial(n_bg, 0.03)), int(rng.binomial(n_bg, 0.015))
-    n_move = int(n_bg * rng.uniform(0.5, 0.65))
+    n_move = int(n_bg * rng.uniform(0.55, 0.7))
     reserved = {k: list(v) for k, v in plan.reserved.items()}
     curb, clear = spawn_curb(rng, rmap, n_move // 3, reserved)
     traffic = curb + spawn_traffic(rng, rmap, n_move - len(curb), gstates[:, 0], reserved, density)
@@ -228,8 +228,11 @@ def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static
     parked = spawn_parked(rng, rmap, n_park, clear + ([plan.parked_slot] if plan.parked_slot else []))
     n_ped = max(0, n_bg - len(traffic) - len(cyclists) - len(parked) - n_other)
     movers = [plan.mover] + plan.designed + traffic + cyclists
-    sim = simulate(movers, rmap, gstates,
-                   draw_offsets(rng, [m.role for m in movers], np.array([m.length for m in movers])))
+    first = [rmap.lanes[m.route[0]] if m.route else None for m in movers]
+    sim = simulate(movers, rmap, gstates, draw_offsets(
+        rng, [m.role for m in movers], np.array([m.length for m in movers]),
+        np.array([ln is not None and ln.left is None for ln in first]),
+        np.array([ln is not None and ln.right is None for ln in first])))
     n_mov = len(movers)
 
     # pedestrians: crossing where no SDC path and (at lights) no green runs over the crosswalk
@@ -284,7 +287,7 @@ def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static
     bg = np.ones(n, dtype=bool)
     bg[: 1 + len(plan.designed)] = False
     full = np.full(n, 0.38)
-    full[1 + len(plan.designed):n_mov] = 0.7  # traffic: leaving the map already ends tracks
+    full[1 + len(plan.designed):n_mov] = 0.8  # traffic: leaving the map already ends tracks
     valid[bg] &= _validity(rng, full[bg])
     on_map = sim.s <= sim.map_len[:, None] + 5.0
     valid[1:n_mov] &= on_map[1:]
@@ -310,7 +313,7 @@ def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static
     moving = np.concatenate((rng.permutation(np.flatnonzero(mov & seen)),
                              rng.permutation(np.flatnonzero(mov & ~seen))))
     others = np.flatnonzero(ok & ~mov)
-    k = int(min(rng.choice(np.arange(1, 9), p=[.2, .2, .15, .13, .1, .08, .07, .07]),
+    k = int(min(rng.choice(np.arange(1, 9), p=[.1, .15, .15, .15, .12, .11, .11, .11]),
                 len(moving) + len(others) + 1))
     chosen: list[int] = []
     if sdc_valid[CURRENT_INDEX] and rng.random() < 0.25:

@@ -4,7 +4,7 @@ or explicit path) as a function of arc length, so that a standing vehicle stays 
 d(s) = bias + a sin(2 pi s / lambda + phase) + cut * clip(kappa(s) * R_CUT, -1, 1)
 
 - bias: the driver holds the lane off-centre (left positive);
-- a slow sinusoid (wavelength 40-160 m): the wander within the lane, whose slope turns
+- a slow sinusoid (wavelength 60-200 m): the wander within the lane, whose slope turns
   the heading by a few hundredths of a radian on straight roads (real WOMD: 0.03 rad median
   |heading change| over 8 s);
 - cut: inside a turn (kappa: signed path curvature, smoothed over ~12 m) the driver cuts the
@@ -25,6 +25,8 @@ import numpy as np
 from womd_curation.synthetic import fmath as fm
 
 R_CUT = 15.0  # m
+EDGE_ROOM = 0.45  # m: the most a driver drifts from the centreline towards oncoming traffic / the curb
+BOTH_ROOM = 0.45  # m: on a lane with both, bias and wander each at most this
 LEFT_CUT = 0.3  # left turns cut less: the inside of a left turn is the oncoming traffic
 SMOOTH = 25  # grid points (of 0.5 m) of the curvature average
 
@@ -41,7 +43,7 @@ class LateralStyle:
 
 STYLES = {
     "sdc": LateralStyle(0.12, 0.35, (0.0, 0.15), (-0.1, 0.5)),
-    "vehicle": LateralStyle(0.35, 0.9, (0.05, 0.55), (-0.5, 1.5)),
+    "vehicle": LateralStyle(0.4, 1.0, (0.05, 0.55), (-0.5, 1.5)),
     "cyclist": LateralStyle(0.15, 0.3, (0.0, 0.2), (0.0, 0.3)),
 }
 
@@ -57,10 +59,14 @@ class Offsets:
     cut: np.ndarray
 
 
-def draw_offsets(rng: np.random.Generator, roles: list[str], lengths: np.ndarray) -> Offsets:
+def draw_offsets(rng: np.random.Generator, roles: list[str], lengths: np.ndarray,
+                 edge_left: np.ndarray, edge_right: np.ndarray) -> Offsets:
     """Offset parameters for movers of the given roles ("sdc", "cyclist", anything else a
-    vehicle) and lengths (n,) (m): trucks and buses (> 7 m) never swing wide (their boxes
-    would sweep the next lane)."""
+    vehicle) and lengths (n,) (m), whose lanes have oncoming traffic on the left (edge_left,
+    (n,) bool: the lane next to the centre line) or the curb on the right (edge_right: parked
+    cars, bike lane). Drivers keep within EDGE_ROOM of the centreline towards such an edge,
+    so a bias points away from a single edge; trucks and buses (> 7 m) never swing wide
+    (their boxes would sweep the next lane)."""
     n = len(roles)
     st = [STYLES.get(r, STYLES["vehicle"]) for r in roles]
     sd = np.array([s.bias_sd for s in st])
@@ -69,10 +75,15 @@ def draw_offsets(rng: np.random.Generator, roles: list[str], lengths: np.ndarray
     lo_c, hi_c = np.array([s.cut for s in st]).T
     bias = np.clip(sd * rng.standard_normal(n), -cap, cap)
     amp = lo_w + (hi_w - lo_w) * rng.random(n)
-    wavenumber = 2 * np.pi / rng.uniform(40.0, 160.0, n)
+    wavenumber = 2 * np.pi / rng.uniform(60.0, 200.0, n)
     phase = rng.uniform(0.0, 2 * np.pi, n)
     cut = lo_c + (hi_c - lo_c) * rng.random(n)
     cut = np.where(lengths > 7.0, np.maximum(cut, 0.0), cut)
+    both = edge_left & edge_right  # one lane each way: room on both sides, a little
+    bias = np.where(both, np.clip(bias, -BOTH_ROOM, BOTH_ROOM),
+                    np.where(edge_left, -np.abs(bias), np.where(edge_right, np.abs(bias), bias)))
+    room = np.where(both, 2 * BOTH_ROOM - np.abs(bias), EDGE_ROOM + np.abs(bias))
+    amp = np.where(edge_left | edge_right, np.minimum(amp, room), amp)
     return Offsets(bias, amp, wavenumber, phase, cut)
 
 

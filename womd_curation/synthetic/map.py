@@ -28,6 +28,8 @@ EDGE_BOUNDARY, EDGE_MEDIAN = 1, 2
 LANE_FREEWAY, LANE_SURFACE, LANE_BIKE = 1, 2, 3
 
 LAYOUTS = ("straight", "curve", "junction3", "junction4")
+ARM_BEND_SD = 0.0008  # 1/m: curvature of a junction arm (real roads are rarely straight)
+ARM_BEND_MAX = 0.12  # rad: heading change along an arm at most
 
 
 @dataclass
@@ -295,12 +297,12 @@ def _turn_of(dir_in: np.ndarray, dir_out: np.ndarray) -> str | None:
 
 
 def junction(rng: np.random.Generator, layout: str, arm_length: float, small: bool) -> RoadMap:
-    """A 3-way (T) or 4-way junction of two roads; arms are straight, multi-lane both ways."""
+    """A 3-way (T) or 4-way junction of two roads; arms bend gently, multi-lane both ways."""
     w = float(rng.uniform(3.3, 3.9))
     speed = float(rng.choice([25.0, 30.0, 35.0, 40.0]))
     b = _Builder(rng, w, speed)
     arms_present = [0, 1, 2, 3] if layout == "junction4" else [0, 1, 2]
-    jitter = rng.uniform(-0.14, 0.14, size=4)
+    jitter = rng.uniform(-0.22, 0.22, size=4)  # arms meet at 70-110 deg
     angles = {a: a * np.pi / 2 + jitter[a] for a in arms_present}
     angles[0] = 0.0 + jitter[0]
     angles[2] = np.pi + jitter[0]  # the main road is straight through the junction
@@ -324,13 +326,20 @@ def junction(rng: np.random.Generator, layout: str, arm_length: float, small: bo
     for a in arms_present:
         u = unit(angles[a])
         n = max(2, int(arm_length / 0.5) + 1)
-        ref = (r_stop[a] + np.linspace(0.0, arm_length, n))[:, None] * u
+        d = np.linspace(0.0, arm_length, n)
+        # real roads bend gently: lateral kappa d^2 / 2 away from the junction, at most
+        # ARM_BEND_MAX rad at the arm's end
+        kappa = float(np.clip(rng.normal(0.0, ARM_BEND_SD), -ARM_BEND_MAX / arm_length,
+                              ARM_BEND_MAX / arm_length))
+        ref = resample((r_stop[a] + d)[:, None] * u + (0.5 * kappa * (d * d))[:, None]
+                       * np.array([-u[1], u[0]]), 0.5)
         n_out, n_in, med = spec[a]
         roads[a] = b.road(ref, n_out, n_in, a, median=med, park_out=park[a][0],
                           park_in=park[a][1], incoming_ends_here=True,
                           center_type=_centre_type(rng) if control != "none" else SOLID_DOUBLE_YELLOW,
                           driveways=0 if small else int(rng.integers(0, 3)),
-                          bike=_bike(rng, small) if a in (0, 2) else (False, False), straight=True)
+                          bike=_bike(rng, small) if a in (0, 2) else (False, False),
+                          straight=kappa == 0.0)
     # connectors
     groups = {a: (0 if a in (0, 2) else 1) for a in arms_present}
     for a in arms_present:

@@ -122,7 +122,7 @@ def _clear_behind(v_sdc: float, v_lane: float) -> float:
 
 
 def random_route(rng: np.random.Generator, lanes: list[Lane], start: int, n_max: int = 4,
-                 p_straight: float = 0.7) -> list[int]:
+                 p_straight: float = 0.55) -> list[int]:
     """Lanes from `start` on; at a junction straight on with probability `p_straight` (where
     the lane goes straight on), else a random turn (real traffic mostly goes straight)."""
     route = [start]

@@ -218,6 +218,7 @@ def leaders(movers: list[Mover], rmap: RoadMap
 
 K_CONFLICTS = 6
 T_GAP = 4.5  # s: an oncoming vehicle closer than this (in time) has the right of way
+LEFT_WAIT = 0.22  # how far into its connector a permissive left turn waits (deeper: it stands in the oncoming lane)
 
 
 def conflicts(movers: list[Mover], rmap: RoadMap
@@ -268,7 +269,7 @@ def conflicts(movers: list[Mover], rmap: RoadMap
         cands.sort()
         for k, (_, j, a, b, pr) in enumerate(cands[:K_CONFLICTS]):
             idx[i, k], line[i, k], clear[i, k], prio[i, k] = j, a, b, pr
-    wait = np.array([0.35 * lanes[e[0]].length if e is not None and lanes[e[0]].turn == "left"
+    wait = np.array([LEFT_WAIT * lanes[e[0]].length if e is not None and lanes[e[0]].turn == "left"
                      and not lanes[e[0]].stop_sign else 0.0 for e in entry])
     return idx, line, clear, prio, wait
 

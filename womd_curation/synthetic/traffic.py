@@ -67,7 +67,7 @@ def spawn_traffic(rng: np.random.Generator, rmap: RoadMap, n_max: int, group0: n
     return out
 
 
-LANE_CHANGE_SHARE = 0.45  # of the moving vehicles on a lane that leaves the map (with a neighbour)
+LANE_CHANGE_SHARE = 0.6  # of the moving vehicles on a lane that leaves the map (with a neighbour)
 
 
 def _change_lane(rng: np.random.Generator, lanes: list[Lane], lane: Lane, m: Mover,
