@@ -65,6 +65,7 @@ class FeatureTask:
     records: tuple[int, ...]
     egos: tuple[int, ...]
     offsets: tuple[int, ...] = ()  # byte offsets of `records` (empty: scan the shard)
+    scenario_ids: tuple[str, ...] = ()  # the report's scenario_id of each of `records`
 
 
 def features_shard(task: FeatureTask, config: dict
@@ -81,6 +82,10 @@ def features_shard(task: FeatureTask, config: dict
         scenario = decode_scenario(raw.data, path=task.path, offset=raw.offset,
                                    record_index=raw.index, tally=tally)
         where = f"{task.path} record {raw.index} at byte {raw.offset}"
+        expect = dict(zip(task.records, task.scenario_ids)).get(raw.index, scenario.scenario_id)
+        if scenario.scenario_id != expect:  # another record where the report had this one
+            raise StageError(f"{where}: scenario {scenario.scenario_id}, the curation report "
+                             f"has {expect} (was the shard changed after curation?)")
         try:
             scene = prepare_scene(scenario, cfg)
         except ValueError as e:
@@ -160,10 +165,10 @@ def _load_npz(data: bytes) -> dict[str, np.ndarray]:
 def plan_tasks(report: pl.DataFrame, input_root: Path | str) -> list[FeatureTask]:
     """One task per shard of the report (in report order), with its kept (record, ego) pairs."""
     kept = (report.filter(pl.col("kept")).group_by("split", "shard", maintain_order=True)
-            .agg("record_index", "ego_track_index", "byte_offset"))
+            .agg("record_index", "ego_track_index", "byte_offset", "scenario_id"))
     pairs = {(split, shard): lists for split, shard, *lists in kept.iter_rows()}
     return [FeatureTask(split, shard, storage.join(str(input_root), shard),
-                        *(tuple(v) for v in pairs.get((split, shard), ((), (), ()))))
+                        *(tuple(v) for v in pairs.get((split, shard), ((), (), (), ()))))
             for split, shard in report.select("split", "shard").unique(maintain_order=True)
             .iter_rows()]
 
