@@ -77,12 +77,13 @@ def features_shard(task: FeatureTask, config: dict
     wanted: dict[int, list[int]] = {}
     for record, ego in zip(task.records, task.egos):
         wanted.setdefault(record, []).append(ego)
+    expected = dict(zip(task.records, task.scenario_ids))
     samples, rows = [], []
     for raw in _kept_records(task, wanted):
         scenario = decode_scenario(raw.data, path=task.path, offset=raw.offset,
                                    record_index=raw.index, tally=tally)
         where = f"{task.path} record {raw.index} at byte {raw.offset}"
-        expect = dict(zip(task.records, task.scenario_ids)).get(raw.index, scenario.scenario_id)
+        expect = expected.get(raw.index, scenario.scenario_id)
         if scenario.scenario_id != expect:  # another record where the report had this one
             raise StageError(f"{where}: scenario {scenario.scenario_id}, the curation report "
                              f"has {expect} (was the shard changed after curation?)")
