@@ -34,12 +34,12 @@ from womd_curation.tfrecord import read_records, write_records
 CURRENT = 10
 N_TRAIN, N_VAL, N_TEST = 48, 16, 16
 # The testing records of this seed, as curate reports them once their future is withheld.
-# Five egos stand still during the history and drive off later (records 0, 3, 7, 9, 13): with
+# Four egos stand still during the history and drive off later (records 4, 5, 7, 9): with
 # their future they are kept, without it they are `static` (< 1 m between the first and the
 # last valid state, which are now both in the history).
-TEST_SEED = 41
+TEST_SEED = 36
 EXPECT_TEST_REASONS = {None: 9, "static": 6, "ego_invalid_at_current": 1}
-EXPECT_STATIC_ONLY_WITHOUT_FUTURE = [0, 3, 7, 9, 13]
+EXPECT_STATIC_ONLY_WITHOUT_FUTURE = [4, 5, 7, 9]
 
 
 def _strip_future(src: Path, dst: Path) -> int:

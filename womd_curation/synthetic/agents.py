@@ -232,7 +232,8 @@ def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static
     sim = simulate(movers, rmap, gstates, draw_offsets(
         rng, [m.role for m in movers], np.array([m.length for m in movers]),
         np.array([ln is not None and ln.left is None for ln in first]),
-        np.array([ln is not None and ln.right is None for ln in first])))
+        np.array([ln is not None and ln.right is None for ln in first]),
+        np.array([ln.extra_width if ln is not None else 0.0 for ln in first])))
     n_mov = len(movers)
 
     # pedestrians: crossing where no SDC path and (at lights) no green runs over the crosswalk
@@ -309,9 +310,13 @@ def make_agents(rng: np.random.Generator, rmap: RoadMap, n_tracks: int, p_static
     ok = valid[:, CURRENT_INDEX] & (fut >= 0.6) & (otype != OTHER)
     ok[0] = False
     mov = ok & (disp > 2.0) & (otype == VEHICLE)
-    seen = fut == 1.0  # WOMD predicts mostly tracks seen over the whole future
-    moving = np.concatenate((rng.permutation(np.flatnonzero(mov & seen)),
-                             rng.permutation(np.flatnonzero(mov & ~seen))))
+    seen = fut == 1.0  # WOMD predicts mostly tracks seen over the whole future ...
+    busy = np.zeros(n, dtype=bool)  # ... and prefers agents that do something: change lanes,
+    busy[:n_mov] = [m.path is not None or any(rmap.lanes[r].turn in ("left", "right")  # turn,
+                                              for r in m.route) for m in movers]  # leave the curb
+    moving = np.concatenate([rng.permutation(np.flatnonzero(mov & seen & busy)),
+                             rng.permutation(np.flatnonzero(mov & seen & ~busy)),
+                             rng.permutation(np.flatnonzero(mov & ~seen))])
     others = np.flatnonzero(ok & ~mov)
     k = int(min(rng.choice(np.arange(1, 9), p=[.1, .15, .15, .15, .12, .11, .11, .11]),
                 len(moving) + len(others) + 1))

@@ -26,7 +26,7 @@ from womd_curation.synthetic import fmath as fm
 
 R_CUT = 15.0  # m
 EDGE_ROOM = 0.45  # m: the most a driver drifts from the centreline towards oncoming traffic / the curb
-BOTH_ROOM = 0.45  # m: on a lane with both, bias and wander each at most this
+NEIGHBOUR_ROOM = 0.6  # m: ... towards a lane of its own direction
 LEFT_CUT = 0.3  # left turns cut less: the inside of a left turn is the oncoming traffic
 SMOOTH = 25  # grid points (of 0.5 m) of the curvature average
 
@@ -60,13 +60,14 @@ class Offsets:
 
 
 def draw_offsets(rng: np.random.Generator, roles: list[str], lengths: np.ndarray,
-                 edge_left: np.ndarray, edge_right: np.ndarray) -> Offsets:
+                 edge_left: np.ndarray, edge_right: np.ndarray, extra: np.ndarray) -> Offsets:
     """Offset parameters for movers of the given roles ("sdc", "cyclist", anything else a
     vehicle) and lengths (n,) (m), whose lanes have oncoming traffic on the left (edge_left,
     (n,) bool: the lane next to the centre line) or the curb on the right (edge_right: parked
-    cars, bike lane). Drivers keep within EDGE_ROOM of the centreline towards such an edge,
-    so a bias points away from a single edge; trucks and buses (> 7 m) never swing wide
-    (their boxes would sweep the next lane)."""
+    cars, bike lane). Bias and wander together stay within EDGE_ROOM of the centreline
+    towards such an edge and within NEIGHBOUR_ROOM towards a lane of the same direction,
+    half of `extra` (n,) more in a lane that much wider; trucks and buses (> 7 m) never swing
+    wide (their boxes would sweep the next lane)."""
     n = len(roles)
     st = [STYLES.get(r, STYLES["vehicle"]) for r in roles]
     sd = np.array([s.bias_sd for s in st])
@@ -79,11 +80,13 @@ def draw_offsets(rng: np.random.Generator, roles: list[str], lengths: np.ndarray
     phase = rng.uniform(0.0, 2 * np.pi, n)
     cut = lo_c + (hi_c - lo_c) * rng.random(n)
     cut = np.where(lengths > 7.0, np.maximum(cut, 0.0), cut)
-    both = edge_left & edge_right  # one lane each way: room on both sides, a little
-    bias = np.where(both, np.clip(bias, -BOTH_ROOM, BOTH_ROOM),
-                    np.where(edge_left, -np.abs(bias), np.where(edge_right, np.abs(bias), bias)))
-    room = np.where(both, 2 * BOTH_ROOM - np.abs(bias), EDGE_ROOM + np.abs(bias))
-    amp = np.where(edge_left | edge_right, np.minimum(amp, room), amp)
+    left = np.where(edge_left, EDGE_ROOM, NEIGHBOUR_ROOM) + extra / 2  # the most it drifts
+    right = np.where(edge_right, EDGE_ROOM, NEIGHBOUR_ROOM) + extra / 2  # each way
+    # a bias points away from a single edge (oncoming traffic, the curb)
+    bias = np.where(edge_left & ~edge_right, -np.abs(bias),
+                    np.where(edge_right & ~edge_left, np.abs(bias), bias))
+    bias = np.clip(bias, -right, left)
+    amp = np.minimum(amp, np.minimum(left - bias, right + bias))
     return Offsets(bias, amp, wavenumber, phase, cut)
 
 

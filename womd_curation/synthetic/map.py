@@ -30,6 +30,8 @@ LANE_FREEWAY, LANE_SURFACE, LANE_BIKE = 1, 2, 3
 LAYOUTS = ("straight", "curve", "junction3", "junction4")
 ARM_BEND_SD = 0.0008  # 1/m: curvature of a junction arm (real roads are rarely straight)
 ARM_BEND_MAX = 0.12  # rad: heading change along an arm at most
+WIDE_LANE_SHARE, WIDE_LANE_M = 0.6, (0.4, 1.4)  # curb-side lanes that are wider, by how much
+RIGHT_TURN_SCALE = 1.5  # right-turn connectors run wider (a tighter curve cuts the corner curb)
 
 
 @dataclass
@@ -59,6 +61,7 @@ class Lane:
     raw: np.ndarray | None = None
     length: float = 0.0
     lane_type: int = LANE_SURFACE
+    extra_width: float = 0.0  # metres wider than the road's lane width (a wide curb lane)
 
 
 @dataclass
@@ -146,19 +149,23 @@ class _Builder:
     def road(self, ref: np.ndarray, n_out: int, n_in: int, arm: int, *, median: float,
              park_out: bool, park_in: bool, incoming_ends_here: bool,
              center_type: int, driveways: int, bike: tuple[bool, bool] = (False, False),
-             straight: bool = False) -> _Road:
+             straight: bool = False, wide: tuple[float, float] = (0.0, 0.0)) -> _Road:
         """Lanes, lines, edges, parking and sidewalks along reference line `ref` (n, 2), ~0.5 m
-        steps (`straight`: a straight line, so offsets keep equal steps)."""
+        steps (`straight`: a straight line, so offsets keep equal steps); the curb-side lane
+        of each side `wide` (out, in) metres wider than the others."""
         w, rng = self.w, self.rng
         nrm = normals(ref)
         outs, ins = [], []
         for j in range(n_out):
-            raw = offset(ref, -(median + (j + 0.5) * w), nrm)
-            outs.append(self.lane(raw, uniform=straight, kind="road", arm=arm, lane_no=j, raw=raw))
+            x = wide[0] if j == n_out - 1 else 0.0
+            raw = offset(ref, -(median + (j + 0.5) * w + x / 2), nrm)
+            outs.append(self.lane(raw, uniform=straight, kind="road", arm=arm, lane_no=j, raw=raw,
+                                  extra_width=x))
         for i in range(n_in):
-            raw = offset(ref, median + (i + 0.5) * w, nrm)[::-1]
+            x = wide[1] if i == n_in - 1 else 0.0
+            raw = offset(ref, median + (i + 0.5) * w + x / 2, nrm)[::-1]
             ins.append(self.lane(raw, uniform=straight, kind="road", arm=arm, lane_no=i, raw=raw,
-                                 incoming=incoming_ends_here))
+                                 incoming=incoming_ends_here, extra_width=x))
         for group in (outs, ins):  # neighbours: lane_no grows to the right of travel
             for a, b in zip(group[:-1], group[1:]):
                 self.lanes[a].right, self.lanes[b].left = b, a
@@ -175,9 +182,9 @@ class _Builder:
         park_w = float(rng.uniform(2.2, 2.7))
         bike_w = 1.6
         sides = []
-        for side, has_park, has_bike, n_l in ((-1, park_out, bike[0], n_out),
-                                              (1, park_in, bike[1], n_in)):
-            lane_edge = median + n_l * w
+        for side, has_park, has_bike, n_l, x in ((-1, park_out, bike[0], n_out, wide[0]),
+                                                 (1, park_in, bike[1], n_in, wide[1])):
+            lane_edge = median + n_l * w + x
             if has_bike and n_l:  # a bike lane beside the curb-side lane, behind a solid line
                 self.lines.append((SOLID_WHITE, offset(ref, side * lane_edge, nrm)))
                 bk = offset(ref, side * (lane_edge + bike_w / 2), nrm)
@@ -231,6 +238,13 @@ def _bike(rng: np.random.Generator, small: bool) -> tuple[bool, bool]:
     return has, has
 
 
+def _wide(rng: np.random.Generator) -> tuple[float, float]:
+    """Extra widths (m) of the two curb-side lanes: wide outside lanes are common on urban
+    streets (drivers there keep away from the parked cars, off the lane's centre)."""
+    return tuple(float(rng.uniform(*WIDE_LANE_M)) if rng.random() < WIDE_LANE_SHARE else 0.0
+                 for _ in range(2))
+
+
 def _centre_type(rng: np.random.Generator) -> int:
     return int(rng.choice([SOLID_DOUBLE_YELLOW, PASSING_DOUBLE_YELLOW, BROKEN_YELLOW, SOLID_YELLOW],
                           p=[0.7, 0.1, 0.1, 0.1]))
@@ -265,7 +279,7 @@ def single_road(rng: np.random.Generator, layout: str, length: float, small: boo
     road = b.road(ref, n_out, n_in, 0, median=median, park_out=rng.random() < 0.7,
                   park_in=rng.random() < 0.7, incoming_ends_here=False,
                   center_type=_centre_type(rng), driveways=0 if small else int(rng.integers(1, 5)),
-                  bike=_bike(rng, small), straight=layout == "straight")
+                  bike=_bike(rng, small), straight=layout == "straight", wide=_wide(rng))
     if rng.random() < (0.25 if layout == "straight" else 0.1):  # speed bump across the road
         k = int(rng.integers(len(ref) // 4, 3 * len(ref) // 4))
         nrm = normals(ref)[k]
@@ -312,7 +326,9 @@ def junction(rng: np.random.Generator, layout: str, arm_length: float, small: bo
     # lanes: arm a's outgoing lanes carry the direction leaving through a.
     spec = {0: (sec_a[0], sec_a[1], sec_a[2]), 2: (sec_a[1], sec_a[0], sec_a[2]),
             1: (sec_b[0], sec_b[1], sec_b[2]), 3: (sec_b[1], sec_b[0], sec_b[2])}
-    half = {a: sec[2] + max(sec[0], sec[1]) * w + 4.3 for a, sec in spec.items()}
+    wide = {a: _wide(rng) for a in arms_present}
+    half = {a: sec[2] + max(sec[0], sec[1]) * w + 4.3 + max(wide.get(a, (0.0,)))
+            for a, sec in spec.items()}
     has_cw = rng.random() < 0.8
     cw_w = float(rng.uniform(3.0, 4.0)) if has_cw else 0.0
     corner = float(rng.uniform(3.0, 6.0))
@@ -339,7 +355,7 @@ def junction(rng: np.random.Generator, layout: str, arm_length: float, small: bo
                           center_type=_centre_type(rng) if control != "none" else SOLID_DOUBLE_YELLOW,
                           driveways=0 if small else int(rng.integers(0, 3)),
                           bike=_bike(rng, small) if a in (0, 2) else (False, False),
-                          straight=kappa == 0.0)
+                          straight=kappa == 0.0, wide=wide[a])
     # connectors
     groups = {a: (0 if a in (0, 2) else 1) for a in arms_present}
     for a in arms_present:
@@ -361,7 +377,7 @@ def junction(rng: np.random.Generator, layout: str, arm_length: float, small: bo
             for i, j in pairs:
                 la, lc = b.lanes[ins[i]], b.lanes[outs[j]]
                 p0, p1 = la.pts[-1], lc.pts[0]
-                scale = 1.0 if turn == "straight" else 1.15
+                scale = {"straight": 1.0, "left": 1.15}.get(turn, RIGHT_TURN_SCALE)
                 pts = hermite(p0, dir_in, p1, unit(angles[c]), scale)
                 sign = control == "all_stop" or (control == "minor_stop" and a == 1)
                 k = b.lane(pts, kind="junction", turn=turn, arm=a, to_arm=c,
@@ -382,8 +398,8 @@ def junction(rng: np.random.Generator, layout: str, arm_length: float, small: bo
             b.cw_paths.append(np.array([mid - nrm * (roads[a].half_out + 1.5),
                                         mid + nrm * (roads[a].half_in + 1.5)]))
         for side, hw in ((-1, roads[a].half_out), (1, roads[a].half_in)):  # curb to the stop line
-            b.edges.append((EDGE_BOUNDARY, resample(np.array([u * r0 + side * nrm * hw,
-                                                              u * r_stop[a] + side * nrm * hw]))))
+            curb = resample(np.array([u * r0 + side * nrm * hw, u * r_stop[a] + side * nrm * hw]))
+            b.edges.append((EDGE_BOUNDARY, curb if side < 0 else curb[::-1]))  # road on its left
         sign_lanes = [k for k in (lane.idx for lane in b.lanes)
                       if b.lanes[k].kind == "junction" and b.lanes[k].arm == a and b.lanes[k].stop_sign]
         if sign_lanes:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from womd_curation.synthetic import fmath as fm
-from womd_curation.synthetic.geometry import blend
+from womd_curation.synthetic.geometry import blend, offset
 from womd_curation.synthetic.map import LANE_SURFACE, Lane, RoadMap
 from womd_curation.synthetic.sim import Mover
 
@@ -24,6 +24,7 @@ MANEUVERS = ("cruise", "accelerate", "brake_to_stop", "left_turn", "right_turn",
              "wait_at_red", "static")
 MPH = 0.44704  # m/s
 CURB_START = 0.4  # share of "accelerate" SDCs on a single road that leave a parking strip
+CURB_IN = 0.3  # m from the strip's centre towards the road where a car leaving it starts
 
 
 class FastRng:
@@ -283,8 +284,8 @@ def _plan_road(rng: np.random.Generator, rmap: RoadMap, maneuver: str) -> SdcPla
         s0 = float(rng.uniform(10.0, 0.3 * lane.length))
         m = _sdc_mover(rng, [a], s0, 0.0, float(rng.uniform(9.0, min(15.0, limit + 3.0))),
                        a_max=float(rng.uniform(1.3, 2.3)))
-        m.path, _, out = blend(rmap.parking[k], lane.raw, s0, s0 + float(rng.uniform(0.5, 3.0)),
-                               float(rng.uniform(12.0, 25.0)))
+        m.path, _, out = blend(offset(rmap.parking[k], CURB_IN), lane.raw, s0,
+                               s0 + float(rng.uniform(0.5, 3.0)), float(rng.uniform(12.0, 25.0)))
         slot = (k, s0 - m.length / 2 - 6.0, out + 6.0)  # the strip is clear where it pulls out
     elif maneuver == "accelerate":
         m = _sdc_mover(rng, [a], s0, float(rng.uniform(0.3, 5.0)),

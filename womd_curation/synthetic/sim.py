@@ -218,7 +218,7 @@ def leaders(movers: list[Mover], rmap: RoadMap
 
 K_CONFLICTS = 6
 T_GAP = 4.5  # s: an oncoming vehicle closer than this (in time) has the right of way
-LEFT_WAIT = 0.22  # how far into its connector a permissive left turn waits (deeper: it stands in the oncoming lane)
+LEFT_WAIT = 0.22  # share of its connector a permissive left turn waits in (deeper: in the oncoming lane)
 
 
 def conflicts(movers: list[Mover], rmap: RoadMap

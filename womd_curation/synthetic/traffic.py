@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from womd_curation.synthetic.geometry import blend
+from womd_curation.synthetic.geometry import blend, offset
 from womd_curation.synthetic.map import LANE_BIKE, LANE_SURFACE, Lane, RoadMap
-from womd_curation.synthetic.sdc import MPH, brake_gap, random_route, vehicle
+from womd_curation.synthetic.sdc import CURB_IN, MPH, brake_gap, random_route, vehicle
 from womd_curation.synthetic.signals import GO
 from womd_curation.synthetic.sim import Mover
 
@@ -109,8 +109,8 @@ def spawn_curb(rng: np.random.Generator, rmap: RoadMap, n_max: int,
         if m.length > 7.0:
             continue
         if r < CURB_SHARE[0]:  # pulls out: standing at the curb, then into the lane
-            m.path, _, end = blend(strip, lane.raw, s0, s0 + float(rng.uniform(1.0, 4.0)),
-                                   float(rng.uniform(12.0, 25.0)))
+            m.path, _, end = blend(offset(strip, CURB_IN), lane.raw, s0,
+                                   s0 + float(rng.uniform(1.0, 4.0)), float(rng.uniform(12.0, 25.0)))
             lo, hi, stand = s0 - 30.0, s0 + 9.1 * vt + 10.0, (s0 - m.length, end)
         else:  # pulls in: drives in the lane, then into the strip and stops there
             m.v0 = vt
