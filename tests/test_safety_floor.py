@@ -197,8 +197,5 @@ def test_synthetic_logged_driving_is_safe_and_comfortable(synthetic):
     assert synthetic["offroad_unknown"].mean() < 0.05
 
 
-@pytest.mark.xfail(strict=False, reason="the generator's short curbs to the stop line are "
-                   "drawn with the road on their right on one side of every arm, and its "
-                   "right-turn lanes cut the corner curbs (womd_curation/synthetic/map.py)")
 def test_synthetic_offroad_target(synthetic):
     assert synthetic["offroad"].mean() <= 0.04
