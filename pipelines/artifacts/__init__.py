@@ -17,7 +17,9 @@ Nothing is ever pickled: manifests are JSON, and the store never loads artifact 
 Modules: ``fingerprints`` (canonical JSON, fingerprints, name rules), ``digests`` (input
 file records and their cache), ``manifest``, ``store`` (reading: ls, resolve, latest,
 lineage, verify, tidy), ``writer`` (lock, staging, partials, atomic commit), ``fsutil``
-(durable file operations), ``errors``. Every public name is importable from here.
+(durable file operations), ``errors``, ``transfer`` (push / pull between stores) and
+``remote`` (a remote store's read side: ls, resolve, lineage, verify). Every public name of
+the modules before ``transfer`` is importable from here.
 """
 
 from pipelines.artifacts.digests import DIGEST_CACHE_NAME, describe_files
