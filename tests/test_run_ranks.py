@@ -9,6 +9,7 @@ import os
 import re
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -26,17 +27,23 @@ NOT_TRAIN = ("curate", "features", "stats", "pca", "latents", "evaluate")
 
 
 def torchrun(*args: str | Path, timeout: float = 600) -> tuple[int, dict[int, list[str]]]:
-    """(exit code, {rank: the lines it printed, stdout and stderr}): torchrun's --tee tags
-    each worker line with its rank (untagged lines are torchrun's own, under -1)."""
+    """(exit code, {rank: the lines it printed, stdout then stderr}; -1: torchrun's own).
+
+    Each rank's lines come from its own log files (``--log-dir``, ``--redirects 3``), not
+    from torchrun's ``--tee`` stream: there a rank's partial line and another rank's line can
+    meet on one line under load, and the second rank's words get the first rank's tag."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
-    done = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
-                           "--nproc-per-node", "2", "--tee", "3", "-m", "pipelines",
-                           *map(str, args)], env=env, stdout=subprocess.PIPE,
-                          stderr=subprocess.STDOUT, text=True, timeout=timeout, cwd=REPO)
-    by_rank: dict[int, list[str]] = {-1: [], 0: [], 1: []}
-    for line in done.stdout.splitlines():
-        m = re.match(r"^\[default(\d+)\]:(.*)$", line)
-        by_rank[int(m.group(1)) if m else -1].append(m.group(2) if m else line)
+    with tempfile.TemporaryDirectory(prefix="torchrun-logs-") as logs:
+        done = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
+                               "--nproc-per-node", "2", "--log-dir", logs, "--redirects", "3",
+                               "-m", "pipelines", *map(str, args)], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              timeout=timeout, cwd=REPO)
+        by_rank: dict[int, list[str]] = {-1: done.stdout.splitlines()}
+        for rank in (0, 1):
+            (folder,) = Path(logs).glob(f"*/attempt_0/{rank}")
+            by_rank[rank] = [line for name in ("stdout.log", "stderr.log")
+                             for line in (folder / name).read_text().splitlines()]
     return done.returncode, by_rank
 
 
@@ -78,7 +85,8 @@ def test_run_all_runs_every_stage_but_train_in_rank_0_alone(shards, tmp_path):
     assert not any("by rank" in x for x in zero["train"] + one["train"])
     assert not any("cache hit" in x for x in out[0] + out[1])
     # rank 1 ran no task of a data stage and committed nothing
-    assert not any(re.search(r"(curate|features): \d+/\d+ shards|committed ", x) for x in out[1])
+    ran = [x for x in out[1] if re.search(r"(curate|features): \d+/\d+ shards|committed ", x)]
+    assert not ran, ran
     assert sum("curate: 3/3 shards" in x for x in out[0]) == 1
     for stage in NOT_TRAIN:
         (d,) = [p for p in (art / stage).iterdir() if not p.name.startswith(".")]
