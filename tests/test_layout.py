@@ -8,14 +8,15 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("womd_curation", "latent", "features", "models", "pipelines")
+PACKAGES = ("womd_curation", "latent", "features", "models", "sim", "pipelines")
 # What each package may import from the project (besides itself).
 ALLOWED = {
     "womd_curation": set(),
     "latent": set(),
     "features": {"womd_curation"},
     "models": {"features", "latent", "womd_curation"},
-    "pipelines": {"womd_curation", "latent", "features", "models"},
+    "sim": {"womd_curation", "latent", "features", "models"},
+    "pipelines": {"womd_curation", "latent", "features", "models", "sim"},
 }
 
 
