@@ -175,9 +175,9 @@ def kinematic_infeasible(xy: np.ndarray, heading: np.ndarray, valid: np.ndarray,
     from the positions (:func:`speed_from_positions`, smoothed as waymax's logged
     velocities are) unless ``speed`` is given (e.g. a rollout's speed channel). A
     transition is infeasible where |a| > max_accel + tolerance or |kappa| > max_curvature +
-    tolerance; the curvature is judged only where the step moves at least ``min_distance_m`` (0.06 m: waymax's
-    0.6 m/s speed floor at 10 Hz; below it the logged heading's noise dominates), here
-    measured as the distance between the two positions.
+    tolerance; the curvature is judged only where the step moves at least
+    ``min_distance_m`` (0.06 m: waymax's 0.6 m/s speed floor at 10 Hz; below it the logged
+    heading's noise dominates), here measured as the distance between the two positions.
 
     Args:
         xy: (..., T, 2) positions; heading: (..., T) radians; valid: (..., T) bool.
