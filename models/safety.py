@@ -185,7 +185,14 @@ def map_hulls(arrays: Mapping[str, np.ndarray], rows: slice | np.ndarray) -> np.
 
 def collisions(plans: Tensor, heading: Tensor, batch: Mapping[str, Tensor],
                plan_valid: Tensor) -> Tensor:
-    """(B, K, T) bool: the ego's box overlaps a valid agent's logged box at that step.
+    """(B, K, T) bool: the ego's box overlaps a valid agent's logged box at that step."""
+    return collision_pairs(plans, heading, batch, plan_valid).any(dim=2)
+
+
+def collision_pairs(plans: Tensor, heading: Tensor, batch: Mapping[str, Tensor],
+                    plan_valid: Tensor) -> Tensor:
+    """(B, K, A, T) bool: the ego's box (centres plans (B, K, T, 2), headings (B, K, T))
+    overlaps agent a's box at step t, where that agent's state is valid.
 
     Only (plan step, agent) pairs whose centres are nearer than the sum of the boxes' half
     diagonals can overlap; the separating-axis test runs on those alone."""
@@ -204,7 +211,7 @@ def collisions(plans: Tensor, heading: Tensor, batch: Mapping[str, Tensor],
             plans[b, k, t], heading[b, k, t], size_e[b],
             batch["eval_agents_future"][b, a, t], batch["eval_agents_future_heading"][b, a, t],
             size_a[b, a])
-    return hit.any(dim=2)
+    return hit
 
 
 # ---------------------------------------------------------------- off-road
