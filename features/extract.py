@@ -166,6 +166,32 @@ def _eval_agents(out: dict[str, np.ndarray], t, sel: np.ndarray, cur: int, h0: f
     out["eval_agents_future_valid"][:n] = valid
 
 
+def _select_agents(t, e: int, cur: int, ax_: np.ndarray, ay_: np.ndarray,
+                   config: FeatureConfig) -> np.ndarray:
+    """Track indices of the agent slots: valid with a finite state at `cur`, inside the
+    selection box (ego-frame positions ax_, ay_ (T,)), not the ego, nearest first."""
+    state = np.stack([t.heading[:, cur], t.velocity_x[:, cur], t.velocity_y[:, cur],
+                      t.length[:, cur], t.width[:, cur]], axis=1)
+    ok = (t.valid[:, cur] & np.isfinite(ax_) & np.isfinite(ay_) & np.isfinite(state).all(axis=1)
+          & (ax_ >= -config.agent_box_behind_m) & (ax_ <= config.agent_box_ahead_m)
+          & (np.abs(ay_) <= config.agent_box_side_m))
+    ok[e] = False
+    cand = np.flatnonzero(ok)
+    dist = np.hypot(ax_[cand], ay_[cand])
+    return cand[np.argsort(dist, kind="stable")[:config.num_agents]]
+
+
+def agent_tracks(scenario: Scenario, ego_track_index: int, config: FeatureConfig
+                 ) -> np.ndarray:
+    """(n,) track indices of the agents `extract_sample` puts in slots 0..n-1 of its sample
+    (the closed-loop simulator moves those tracks)."""
+    t, e, cur = scenario.tracks, int(ego_track_index), int(scenario.current_time_index)
+    h0 = float(_wrapped(t.heading[e, cur]))
+    c0, s0 = np.cos(h0), np.sin(h0)
+    dx, dy = t.x[:, cur] - float(t.x[e, cur]), t.y[:, cur] - float(t.y[e, cur])
+    return _select_agents(t, e, cur, c0 * dx + s0 * dy, -s0 * dx + c0 * dy, config)
+
+
 def extract_sample(scenario: Scenario, ego_track_index: int, config: FeatureConfig,
                    scene: Scene | None = None) -> dict[str, np.ndarray]:
     """The sample of one ego track: a dict name -> array as in ``sample_arrays(config)``.
@@ -224,15 +250,7 @@ def extract_sample(scenario: Scenario, ego_track_index: int, config: FeatureConf
 
     # Agents.
     ax_, ay_ = to_ego(t.x[:, cur], t.y[:, cur])
-    state = np.stack([t.heading[:, cur], t.velocity_x[:, cur], t.velocity_y[:, cur],
-                      t.length[:, cur], t.width[:, cur]], axis=1)
-    ok = (t.valid[:, cur] & np.isfinite(ax_) & np.isfinite(ay_) & np.isfinite(state).all(axis=1)
-          & (ax_ >= -config.agent_box_behind_m) & (ax_ <= config.agent_box_ahead_m)
-          & (np.abs(ay_) <= config.agent_box_side_m))
-    ok[e] = False
-    cand = np.flatnonzero(ok)
-    dist = np.hypot(ax_[cand], ay_[cand])
-    sel = cand[np.argsort(dist, kind="stable")[:config.num_agents]]
+    sel = _select_agents(t, e, cur, ax_, ay_, config)
     n = sel.size
     if n:
         avx, avy = rotate(t.velocity_x[sel, cur].astype(np.float64),

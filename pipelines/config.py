@@ -104,6 +104,20 @@ CONSTRAINTS: dict[str, dict[str, Any]] = {
     "evaluate.max_samples": {"min": 0},
     "evaluate.fanout_scenes": {"min": 0},
     "evaluate.guidance_mixes": {"choices": ("all", "no_oracle"), "min_len": 1},
+    "simulate.split": {"min_len": 1},
+    "simulate.max_samples": {"min": 0},
+    "simulate.planners": {"choices": ("log_replay", "constant_velocity", "bc_mlp", "diffusion",
+                                      "diffusion_guided"), "min_len": 1},
+    "simulate.select": {"choices": ("cost", "medoid"), "min_len": 1},
+    "simulate.agents": {"choices": ("log", "idm"), "min_len": 1},
+    "simulate.replan_every": {"min": 1, "max": 80},
+    "simulate.replan_sweep": {"min": 1, "max": 80},
+    "simulate.k": {"min": 1},
+    "simulate.num_steps": {"min": 1},
+    "simulate.guidance_weight": {"min": 0.0},
+    "simulate.train_preset": {"choices": ("train",) + PRESETS},
+    "simulate.batch_scenes": {"min": 1},
+    "simulate.figure_scenes": {"min": 0},
 }
 
 # Keys that were renamed: using the old name is an error that names the new one.

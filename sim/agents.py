@@ -185,6 +185,11 @@ class IDMAgents:
         self.replayed = replayed
         self.static = held & ~replayed
         self.reactive = ~replayed & ~self.static
+        d = np.diff(self.path, axis=2)                                       # (B, A, S, 2)
+        self._seg_start = self.path[:, :, :-1]
+        self._seg_length = np.linalg.norm(d, axis=-1)
+        self._seg_unit = d / np.maximum(self._seg_length, _EPS)[..., None]
+        self._seg_heading = np.arctan2(self._seg_unit[..., 1], self._seg_unit[..., 0])
         self.s = np.zeros_like(heading0)
         self.v = np.where(self.reactive, np.maximum(np.asarray(speed0, f), 0.0), 0.0)
         self.k = 0
@@ -220,7 +225,10 @@ class IDMAgents:
 
     def leaders(self, ego: np.ndarray, ego_size: np.ndarray) -> tuple[np.ndarray, ...]:
         """Each agent's leader (module docstring): gap (B, A) m, leader speed along the path
-        (B, A) m/s, has_lead (B, A) bool (only reactive agents have leaders)."""
+        (B, A) m/s, has_lead (B, A) bool (only reactive agents have leaders).
+
+        Only (agent, candidate) pairs whose centres are within the look-ahead (plus both
+        half-lengths) are projected on the agent's path: a leader farther cannot count."""
         c = self.config
         xy, heading, valid = self.states()
         b, a = heading.shape
@@ -230,36 +238,46 @@ class IDMAgents:
         cand_v = np.concatenate([self.speeds(), ego[:, None, 3]], axis=1)
         cand_size = np.concatenate([self.size, np.asarray(ego_size, np.float64)[:, None]], 1)
         cand_ok = np.concatenate([valid, np.ones((b, 1), bool)], axis=1)
-        start = self.path[:, :, :-1]                                        # (B, A, S, 2)
-        d = np.diff(self.path, axis=2)
-        length = np.linalg.norm(d, axis=-1)
-        unit = d / np.maximum(length, _EPS)[..., None]
-        rel = cand_xy[:, None, :, None, :] - start[:, :, None]             # (B, A, C, S, 2)
-        t = np.clip(np.sum(rel * unit[:, :, None], -1), 0.0, length[:, :, None])
-        lateral = np.linalg.norm(rel - t[..., None] * unit[:, :, None], axis=-1)
-        seg_arc = self.arc[:, :, None, :-1] + t                              # (B, A, C, S)
-        ahead = (seg_arc > self.s[:, :, None, None]) & (
-            seg_arc <= self.s[:, :, None, None] + c.lookahead_m)
-        lateral = np.where(ahead & (length[:, :, None] > _EPS), lateral, np.inf)
-        best = np.argmin(lateral, axis=-1)[..., None]                        # (B, A, C, 1)
-        lat = np.take_along_axis(lateral, best, -1)[..., 0]
-        s_c = np.take_along_axis(seg_arc, best, -1)[..., 0]
-        seg_h = np.arctan2(unit[..., 1], unit[..., 0])                      # (B, A, S)
-        dh = cand_h[:, None, :] - np.take_along_axis(
-            np.broadcast_to(seg_h[:, :, None], lateral.shape), best, -1)[..., 0]
-        ext = 0.5 * (cand_size[:, None, :, 0] * np.abs(np.cos(dh))
-                     + cand_size[:, None, :, 1] * np.abs(np.sin(dh)))
-        gap = s_c - self.s[..., None] - 0.5 * self.size[:, :, None, 0] - ext
-        tol = 0.5 * (self.size[:, :, None, 1] + cand_size[:, None, :, 1]) + c.lateral_margin_m
+        here = self._on_path()[0]
+        reach = (c.lookahead_m + c.lateral_margin_m
+                 + 0.5 * (self.size[:, :, None].sum(-1) + cand_size[:, None].sum(-1)))
+        near = np.linalg.norm(cand_xy[:, None] - here[:, :, None], axis=-1) <= reach
         not_self = ~np.eye(a, a + 1, dtype=bool)[None]
-        counts = (lat <= tol) & cand_ok[:, None, :] & not_self & self.reactive[..., None]
-        gap = np.where(counts, gap, np.inf)
+        pairs = near & cand_ok[:, None, :] & not_self & self.reactive[..., None]
+        gap = np.full((b, a, a + 1), np.inf)
+        along = np.zeros((b, a, a + 1))
+        bi, ai, ci = np.nonzero(pairs)
+        if bi.size:
+            gap[bi, ai, ci], along[bi, ai, ci] = self._pair_gaps(
+                bi, ai, cand_xy[bi, ci], cand_h[bi, ci], cand_v[bi, ci], cand_size[bi, ci])
         lead = np.argmin(gap, axis=-1)[..., None]
         lead_gap = np.take_along_axis(gap, lead, -1)[..., 0]
-        along = np.maximum(cand_v[:, None, :] * np.cos(dh), 0.0)
         lead_v = np.take_along_axis(along, lead, -1)[..., 0]
         has = np.isfinite(lead_gap)
         return np.where(has, lead_gap, 0.0), np.where(has, lead_v, 0.0), has
+
+    def _pair_gaps(self, bi: np.ndarray, ai: np.ndarray, xy: np.ndarray, heading: np.ndarray,
+                   speed: np.ndarray, size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(gap (P,) m, inf where the candidate is not a leader; its speed along the path
+        (P,)) of P (agent, candidate) pairs: agent (bi, ai), candidates' xy (P, 2), heading,
+        speed (P,), size (P, 2)."""
+        c = self.config
+        start, unit = self._seg_start[bi, ai], self._seg_unit[bi, ai]       # (P, S, 2)
+        length, s = self._seg_length[bi, ai], self.s[bi, ai]                 # (P, S), (P,)
+        rel = xy[:, None] - start
+        t = np.clip(np.sum(rel * unit, -1), 0.0, length)
+        lateral = np.linalg.norm(rel - t[..., None] * unit, axis=-1)
+        seg_arc = self.arc[bi, ai, :-1] + t                                  # (P, S)
+        ahead = (seg_arc > s[:, None]) & (seg_arc <= s[:, None] + c.lookahead_m)
+        lateral = np.where(ahead & (length > _EPS), lateral, np.inf)
+        best = np.argmin(lateral, axis=-1)[:, None]
+        lat = np.take_along_axis(lateral, best, -1)[:, 0]
+        s_c = np.take_along_axis(seg_arc, best, -1)[:, 0]
+        dh = heading - np.take_along_axis(self._seg_heading[bi, ai], best, -1)[:, 0]
+        ext = 0.5 * (size[:, 0] * np.abs(np.cos(dh)) + size[:, 1] * np.abs(np.sin(dh)))
+        gap = s_c - s - 0.5 * self.size[bi, ai, 0] - ext
+        tol = 0.5 * (self.size[bi, ai, 1] + size[:, 1]) + c.lateral_margin_m
+        return np.where(lat <= tol, gap, np.inf), np.maximum(speed * np.cos(dh), 0.0)
 
     def advance(self, ego: np.ndarray, ego_size: np.ndarray) -> None:
         """One step (dt) of every agent, reacting to the ego (B, 4) ``[x, y, heading, speed]``

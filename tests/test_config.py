@@ -47,6 +47,14 @@ PAPER = {
                  "guidance_step_size": 0.005, "guidance_inner_steps": 1,
                  "guidance_active_fraction": 0.2, "guidance_max_step_m": 3.0, "seed": 0,
                  "batch_scenes": 64, "max_samples": 0, "fanout_scenes": 3, "selection": ""},
+    # closed loop (not in the paper): every planner, both agent modes, replanning each 1 s
+    "simulate": {"split": "validation", "max_samples": 0,
+                 "planners": ["log_replay", "constant_velocity", "bc_mlp", "diffusion",
+                              "diffusion_guided"],
+                 "select": ["cost", "medoid"], "agents": ["log", "idm"], "replan_every": 10,
+                 "replan_sweep": [5, 20], "k": 16, "num_steps": 20, "seed": 0,
+                 "guidance_weight": 4.0, "train_preset": "train", "models": "",
+                 "batch_scenes": 64, "figure_scenes": 3, "animation": True},
 }
 
 
@@ -54,7 +62,7 @@ def test_packaged_defaults_reproduce_the_paper():
     assert load_config(None, []) == PAPER
     assert defaults() == PAPER
     assert cfgmod.stages() == ["run", "curate", "features", "stats", "pca", "latents", "train",
-                               "evaluate"]
+                               "evaluate", "simulate"]
     for stage in PAPER:
         for key, value in PAPER[stage].items():
             assert type(load_config()[stage][key]) is type(value), f"{stage}.{key}"
@@ -146,7 +154,7 @@ BAD = [
     (["curat.ego=sdc"], "curat: unknown stage; did you mean curate? (from --set curat.ego=sdc)"),
     (["optim.lr=1"],
      "optim: unknown stage; known stages: run, curate, features, stats, pca, latents, train, "
-     "evaluate (from --set optim.lr=1)"),
+     "evaluate, simulate (from --set optim.lr=1)"),
     (["train.lr=1"],
      "train.lr: unknown key; known keys: preset, model, goal, goal_dropout, steps, batch_size, "
      "checkpoint_every, prediction, latent_scale, metre_weighting, ema_decay, noise_draws, seed, precision, compile, prefetch, map_memory_share, "

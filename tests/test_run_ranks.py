@@ -21,9 +21,11 @@ REPO = Path(__file__).resolve().parents[1]
 SMALL = ["--set", "train.preset=demo", "--set", "train.steps=4", "--set",
          "train.checkpoint_every=2", "--set", "train.batch_size=16", "--set",
          "evaluate.experiment=main", "--set", "evaluate.num_steps=2", "--set",
-         "evaluate.batch_scenes=8", "--set", "evaluate.max_samples=4", "--workers", "1",
-         "--no-progress"]
-NOT_TRAIN = ("curate", "features", "stats", "pca", "latents", "evaluate")
+         "evaluate.batch_scenes=8", "--set", "evaluate.max_samples=4", "--set",
+         "simulate.max_samples=2", "--set", "simulate.agents=[\"log\"]", "--set",
+         "simulate.replan_sweep=[]", "--set", "simulate.k=2", "--set", "simulate.num_steps=2",
+         "--set", "simulate.animation=false", "--workers", "1", "--no-progress"]
+NOT_TRAIN = ("curate", "features", "stats", "pca", "latents", "evaluate", "simulate")
 
 
 def torchrun(*args: str | Path, timeout: float = 600) -> tuple[int, dict[int, list[str]]]:
@@ -85,7 +87,7 @@ def test_run_all_runs_every_stage_but_train_in_rank_0_alone(shards, tmp_path):
     assert not any("by rank" in x for x in zero["train"] + one["train"])
     assert not any("cache hit" in x for x in out[0] + out[1])
     # rank 1 ran no task of a data stage and committed nothing
-    ran = [x for x in out[1] if re.search(r"(curate|features): \d+/\d+ shards|committed ", x)]
+    ran = [x for x in out[1] if re.search(r"(curate|features|simulate): \d+/\d+ shards|committed ", x)]
     assert not ran, ran
     assert sum("curate: 3/3 shards" in x for x in out[0]) == 1
     for stage in NOT_TRAIN:

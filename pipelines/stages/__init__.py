@@ -12,7 +12,8 @@ import importlib
 from collections.abc import Iterator, Mapping
 from types import ModuleType
 
-STAGE_NAMES = ("curate", "features", "stats", "pca", "latents", "train", "evaluate")
+STAGE_NAMES = ("curate", "features", "stats", "pca", "latents", "train", "evaluate",
+               "simulate")
 
 
 class _Stages(Mapping[str, ModuleType]):

@@ -146,6 +146,15 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
 def _models(ctx: RunContext, config: dict[str, Any], latents: Manifest, features: Manifest,
             plan: dict[str, list[RunSpec]], refs: list[str]) -> dict[str, Manifest]:
     """{variant: train artifact} of every model the plan scores."""
+    variants = {r.variant for runs in plan.values() for r in runs if r.variant}
+    return scored_models(ctx, config, latents, features, variants, refs)
+
+
+def scored_models(ctx: RunContext, config: dict[str, Any], latents: Manifest,
+                  features: Manifest, variants: set[str], refs: list[str]
+                  ) -> dict[str, Manifest]:
+    """{variant: train artifact} of `variants` (pipelines.evaluation.lookup), with the
+    `train_preset` of `config` (an evaluate or simulate section) and the `refs` it names."""
     section = ctx.section(train.STAGE)
     if config["train_preset"] != "train":
         section["preset"] = config["train_preset"]
@@ -153,7 +162,6 @@ def _models(ctx: RunContext, config: dict[str, Any], latents: Manifest, features
                                    "train.selection")
     if train.STAGE in ctx.upstream:
         refs = [*refs, ctx.upstream[train.STAGE]]
-    variants = {r.variant for runs in plan.values() for r in runs if r.variant}
     return find_models(ctx.store, latents, variants, section,
                        trained_on[0].fingerprint if trained_on else None, refs)
 
@@ -176,7 +184,7 @@ def _predictor(run: RunSpec, loaded: dict[str, Any], config: dict[str, Any],
                              config["cfg_weight"], guidance, model.config.goal, store_config)
 
 
-def _feature_config(features: Manifest) -> FeatureConfig:
+def feature_config(features: Manifest) -> FeatureConfig:
     """The features config a store was built with (keys it predates: their defaults)."""
     known = {f.name for f in fields(FeatureConfig)}
     try:
@@ -186,7 +194,7 @@ def _feature_config(features: Manifest) -> FeatureConfig:
         raise StageError(f"{features.ref}: its features config: {e}") from None
 
 
-def _load_models(ctx: RunContext, models: dict[str, Manifest], device: torch.device
+def load_models(ctx: RunContext, models: dict[str, Manifest], device: torch.device
                  ) -> dict[str, Any]:
     loaded = {}
     for variant, m in models.items():
@@ -206,8 +214,8 @@ def _evaluate(ctx: RunContext, out: Path, config: dict[str, Any], features: Mani
     arrays, index = load_scored_split(ctx, features, config["split"], config["max_samples"],
                                       rows)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    loaded = _load_models(ctx, models, device)
-    store_config = _feature_config(features)
+    loaded = load_models(ctx, models, device)
+    store_config = feature_config(features)
     ks = sorted({config["k"], config["k_womd"]}, reverse=True)
     fan_pos = fanout_positions(index, config["fanout_scenes"])
     runs = {r.key: r for rs in plan.values() for r in rs}

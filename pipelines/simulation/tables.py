@@ -1,0 +1,82 @@
+"""The closed-loop tables: per run, the means of the per-rollout metrics over the rollouts
+that ran (status "ok"); the rollouts that did not run are counted, with their reasons, in
+``failed``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import polars as pl
+
+from pipelines.evaluation.tables import fmt
+from pipelines.simulation.runs import SimRun
+
+RATES = ("collision", "at_fault_collision", "offroad", "collision_or_offroad",
+         "uncomfortable", "ttc_violation", "wrong_way", "off_route", "kinematic_infeasible",
+         "making_progress")
+MEANS = ("progress", "ade", "fde", "score", "open_loop_ade", "offroad_unknown")
+COLUMNS = (("collision", "collision"), ("at_fault_collision", "at fault"),
+           ("offroad", "off-road"), ("collision_or_offroad", "collision or off-road"),
+           ("progress", "progress"), ("ade", "log ADE (m)"), ("uncomfortable", "uncomfortable"),
+           ("ttc_violation", "TTC < 0.95 s"), ("score", "composite"),
+           ("open_loop_ade", "open-loop ADE, first plan (m)"))
+
+
+def summarise(metrics: pl.DataFrame, plan: dict[str, list[SimRun]]) -> dict[str, dict[str, Any]]:
+    """{run key: {metric: mean over the run's simulated rollouts, n, failed, reasons}}."""
+    runs = {r.key: r for rs in plan.values() for r in rs}
+    out: dict[str, dict[str, Any]] = {}
+    for key, r in runs.items():
+        rows = metrics.filter(pl.col("run") == key)
+        ok = rows.filter(pl.col("status") == "ok")
+        if "collision" in ok.columns:
+            ok = ok.with_columns((pl.col("collision") | pl.col("offroad"))
+                                 .alias("collision_or_offroad"))
+        row: dict[str, Any] = {"planner": r.planner, "select": r.select, "agents": r.agents,
+                               "replan_every": r.replan_every, "label": r.label,
+                               "n": ok.height, "failed": rows.height - ok.height,
+                               "reasons": dict(rows.filter(pl.col("status") != "ok")
+                                               .group_by("status").len().iter_rows())}
+        for name in RATES + MEANS:
+            if name in ok.columns and ok.height:
+                v = ok[name].cast(pl.Float64).drop_nans().drop_nulls()
+                row[name] = float(v.mean()) if len(v) else None
+            else:
+                row[name] = None
+        out[key] = row
+    return out
+
+
+def _table(keys: list[str], summary: dict[str, dict], first: str) -> list[str]:
+    head = [first, "n", *(h for _, h in COLUMNS)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for key in keys:
+        s = summary[key]
+        name = s["label"] if first == "planner" else f"{s['label']}, R = {s['replan_every']}"
+        failed = f" ({s['failed']} not run)" if s["failed"] else ""
+        lines.append("| " + " | ".join([name, f"{s['n']}{failed}",
+                                        *(fmt(s[c]) for c, _ in COLUMNS)]) + " |")
+    return lines
+
+
+def sim_tables(summary: dict[str, dict], plan: dict[str, list[SimRun]]) -> str:
+    """Markdown: one table per agents mode (every planner), then the replan-period sweep."""
+    out: list[str] = []
+    modes = dict.fromkeys(r.agents for r in plan["main"])
+    names = {"log": "non-reactive agents (log replay)", "idm": "reactive agents (IDM)"}
+    for mode in modes:
+        keys = [r.key for r in plan["main"] if r.agents == mode]
+        r0 = next(r for r in plan["main"] if r.agents == mode)
+        out += [f"### Closed loop, {names.get(mode, mode)}, replanning every "
+                f"{r0.replan_every / 10:g} s", "", *_table(keys, summary, "planner"), ""]
+    if plan.get("replan"):
+        out += ["### Replan period (non-reactive)", "",
+                *_table([r.key for r in plan["replan"]], summary, "planner, period (steps)"),
+                ""]
+    reasons: dict[str, int] = {}
+    for s in summary.values():
+        for why, n in s["reasons"].items():
+            reasons[why] = reasons.get(why, 0) + n
+    if reasons:
+        out += ["Rollouts not run: " + "; ".join(f"{n} x {why}" for why, n in reasons.items())]
+    return "\n".join(out).rstrip()

@@ -1,0 +1,101 @@
+"""sim.world: the planner input at a replan is the store's feature code on the simulated
+state (one code path), in the frame of the simulated pose."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from features.config import FeatureConfig
+from features.extract import extract_sample
+from sim.world import Pose, SimError, World, logged_states, scene_at
+from womd_curation.decode import decode_scenario
+from womd_curation.synthetic import SyntheticConfig, make_scenario
+
+
+@pytest.fixture(scope="module")
+def scenarios():
+    config = SyntheticConfig(num_scenarios=6, seed=5)
+    return [decode_scenario(make_scenario(config, i).SerializeToString(deterministic=True))
+            for i in range(6)]
+
+
+def _world(sc, config=FeatureConfig()) -> World:
+    return World.build(sc, int(sc.sdc_track_index), config)
+
+
+def test_at_the_current_step_the_input_is_the_store_sample_exactly(scenarios):
+    config = FeatureConfig()
+    for sc in scenarios:
+        w = _world(sc, config)
+        sample, pose = w.sample_at(w.start, np.zeros((0, 4)))
+        stored = extract_sample(sc, int(sc.sdc_track_index), config)
+        assert sample.keys() == stored.keys()
+        for name in stored:
+            np.testing.assert_array_equal(sample[name], stored[name], err_msg=name)
+        assert pose == Pose(0.0, 0.0, 0.0)
+
+
+def test_a_later_input_is_built_from_the_simulated_past_in_its_frame(scenarios):
+    sc = scenarios[0]
+    w = _world(sc)
+    states, valid = logged_states(w)
+    assert valid.all()
+    moved = states[:20].copy()
+    moved[:, 1] += 1.0                      # the simulated ego drove 1 m to the left
+    sample, pose = w.sample_at(w.start + 20, moved)
+    assert pose.x == pytest.approx(moved[-1, 0]) and pose.y == pytest.approx(moved[-1, 1])
+    assert pose.heading == pytest.approx(moved[-1, 2], abs=1e-6)   # float32 heading store
+    # ego history: the simulated states in the new frame; the current one at the origin
+    hist = sample["ego_history"]
+    np.testing.assert_allclose(hist[-1, :2], 0.0, atol=1e-9)
+    back = pose.to_parent(hist[:, :2].astype(np.float64))
+    np.testing.assert_allclose(back, moved[-11:, :2], atol=1e-4)
+    np.testing.assert_allclose(np.hypot(hist[-1, 4], hist[-1, 5]), moved[-1, 3], rtol=1e-5)
+    # the goal and the future are the logged positions still ahead, seen from the new pose
+    logged_ahead = pose.from_parent(states[20:, :2])
+    np.testing.assert_allclose(sample["future"][:60], logged_ahead, atol=1e-4)
+    assert not sample["future_valid"][60:].any()           # past the log's last step
+
+
+def test_a_shared_scene_gives_the_same_input(scenarios):
+    sc = scenarios[1]
+    w = _world(sc)
+    states, _ = logged_states(w)
+    a, _ = w.sample_at(w.start + 30, states[:30])
+    b, _ = w.sample_at(w.start + 30, states[:30], scene=scene_at(sc, w.start + 30, w.config))
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_simulated_agents_replace_their_tracks_in_the_input(scenarios):
+    sc = next(s for s in scenarios if len(_world(s).agents) >= 2)
+    w = _world(sc)
+    stored = extract_sample(sc, int(sc.sdc_track_index), w.config)
+    # the slots are the tracks agent_tracks names: their positions match the stored agents
+    t = sc.tracks
+    xy = w.frame.from_parent(np.stack([t.x[w.agents, w.start], t.y[w.agents, w.start]], -1))
+    np.testing.assert_allclose(stored["agents"][:len(w.agents), :2], xy, atol=1e-4)
+    states, _ = logged_states(w)
+    n = len(w.agents)
+    frozen = np.repeat(xy[:, None], 10, axis=1)              # the agents stood still
+    heading = np.zeros((n, 10))
+    sample, _ = w.sample_at(w.start + 10, states[:10],
+                            (frozen, heading, np.ones((n, 10), bool)))
+    sc10 = w.scenario_at(w.start + 10, states[:10], (frozen, heading, np.ones((n, 10), bool)))
+    np.testing.assert_allclose(sc10.tracks.x[w.agents, w.start + 10], t.x[w.agents, w.start],
+                               atol=1e-6)
+    assert np.all(sc10.tracks.velocity_x[w.agents, w.start + 10] == 0.0)
+    assert sample["agents_valid"].any()
+
+
+def test_a_short_scenario_is_a_reason_not_a_crash(scenarios):
+    from dataclasses import replace
+
+    sc = scenarios[2]
+    t = sc.tracks
+    cut = replace(t, **{f: getattr(t, f)[:, :50] for f in ("x", "y", "z", "length", "width",
+                                                           "height", "heading", "velocity_x",
+                                                           "velocity_y", "valid")})
+    with pytest.raises(SimError, match="50 steps"):
+        World.build(replace(sc, tracks=cut), int(sc.sdc_track_index), FeatureConfig())
