@@ -158,6 +158,13 @@ CASES: dict[str, Case] = {          # "SCRIPT" or "SCRIPT (what)": a case of SCR
          (row(r"(BC-MLP \(route\)|diffusion \((route|endpoint)\)) \[\w+\]", 10), 3),
          (r"^\d+ of \d+ samples have an agent within 10 m", 1)),
         files=("{tmp}/safety.json",), chain=True),
+    "bench_simulate.py": Case(
+        ("--artifacts", "{art}", "--set", "train.preset=demo", "--set", "train.steps=2",
+         "--set", "simulate.k=2", "--set", "simulate.num_steps=2", "--samples", "2",
+         "--repeats", "1"),
+        ((r"^\| planner \| rollouts/s \| ms/rollout \|", 1),
+         (row(r"(log replay|constant velocity|bc mlp|diffusion( guided)? \(cost\))", 6), 5)),
+        chain=True),
     "study_planner.py": Case(
         ("--artifacts", "{art}", "--steps", "2", "--only", "demo", "--samplers", "N=20",
          "--samples", "3", "--k", "2", "--out", "{tmp}/study.json"),

@@ -22,7 +22,7 @@ already done. Artifact layout::
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -79,7 +79,22 @@ def _models(ctx: RunContext, config: dict, latents: Manifest, features: Manifest
         if variants else {}
 
 
-def run(ctx: RunContext) -> tuple[Manifest, bool]:
+@dataclass(frozen=True)
+class Setup:
+    """What a simulate run needs, resolved from the store and the configuration."""
+
+    config: dict[str, Any]        # the section as fingerprinted (with sampling, guidance)
+    plan: dict[str, list[SimRun]]
+    tasks: list[SimTask]
+    group: str                    # the scored split's Zarr group
+    features: dict[str, Any]      # the store's features config
+    models: Models
+    inputs: dict[str, str]
+
+
+def setup(ctx: RunContext) -> Setup:
+    """Resolves the section's runs, models, scored samples and their shards (StageError /
+    ConfigError with one line where it cannot)."""
     config = ctx.section(STAGE)
     refs = model_refs(config.pop("models", ""))
     if config["split"] == "testing":
@@ -89,8 +104,7 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     features = ctx.store.resolve(f"{samples.FEATURES_STAGE}@"
                                  f"{latents.inputs[samples.FEATURES_STAGE]}")
     plan = sim_runs(config)
-    runs = all_runs(plan)
-    models = _models(ctx, config, latents, features, runs, refs)
+    models = _models(ctx, config, latents, features, all_runs(plan), refs)
     ev = ctx.section(evaluate.STAGE)
     guidance = guidance_config(ev, "no_oracle")
     config["sampling"] = {k: ev[k] for k in ("eta", "clip_sample", "init_noise_scale")}
@@ -100,15 +114,20 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
               **{f"{train.STAGE}.{v}": m.fingerprint for v, m in models.items()}}
     index = _scored_index(ctx, features, config["split"], config["max_samples"])
     upstream = ctx.store.resolve(f"{curate.STAGE}@{features.inputs[curate.STAGE]}")
-    tasks = plan_tasks(index, upstream.extra["input_root"])
-    group = str(samples.store_path(ctx.store, features) / config["split"])
     checkpoints = {v: (str(ctx.store.path(train.STAGE, m.fingerprint) / "best.pt"),
                        m.config["model"]["goal"], m.config["model"]["num_map_polylines"])
                    for v, m in models.items()}
     spec = Models(checkpoints, config["k"], config["num_steps"], config["seed"], ev["eta"],
                   ev["clip_sample"], ev["init_noise_scale"], guidance,
                   config["guidance_weight"])
-    keys = [f"{i:06d}" for i in range(len(tasks))]
+    return Setup(config, plan, plan_tasks(index, upstream.extra["input_root"]),
+                 str(samples.store_path(ctx.store, features) / config["split"]),
+                 features_stage_config(features), spec, inputs)
+
+
+def run(ctx: RunContext) -> tuple[Manifest, bool]:
+    s = setup(ctx)
+    keys = [f"{i:06d}" for i in range(len(s.tasks))]
 
     def build(writer: ArtifactWriter) -> dict:
         def commit(key: str, result: tuple[bytes, bytes, dict]) -> int:
@@ -121,12 +140,12 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
         def done(key: str) -> bool:
             return writer.has_partial(f"{key}.metrics")
 
-        run_tasks(STAGE, simulate_shard, tasks, keys, done, commit, ctx.execution,
-                  group=group, features=features_stage_config(features), models=spec,
-                  config=config, runs=runs)
-        return _assemble(writer, keys, config, plan, group)
+        run_tasks(STAGE, simulate_shard, s.tasks, keys, done, commit, ctx.execution,
+                  group=s.group, features=s.features, models=s.models, config=s.config,
+                  runs=all_runs(s.plan))
+        return _assemble(writer, keys, s.config, s.plan, s.group)
 
-    return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
+    return build_artifact(ctx, STAGE, SCHEMA_VERSION, s.config, s.inputs, build)
 
 
 def features_stage_config(features: Manifest) -> dict:
