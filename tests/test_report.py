@@ -27,6 +27,10 @@ TRAIN = ["--set", "train.preset=demo", "--set", "train.steps=2", "--no-progress"
 EVALUATE = ["--set", "evaluate.split=heldout", "--set", "evaluate.sweep_steps=[2, 4]",
             "--set", "evaluate.num_steps=4", "--set", "evaluate.k=6", "--set",
             "evaluate.k_womd=3"]
+SIMULATE = ["--set", "simulate.split=heldout", "--set", "simulate.max_samples=3",
+            "--set", 'simulate.agents=["log"]', "--set", "simulate.replan_sweep=[]",
+            "--set", "simulate.k=2", "--set", "simulate.num_steps=2",
+            "--set", "simulate.figure_scenes=2", "--workers", "1"]
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
                  "--no-first-run", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync"]
@@ -226,6 +230,50 @@ def test_a_model_trained_on_a_selection_is_reproduced_with_it(chain, tmp_path, c
     html = (tmp_path / "page" / PAGE_NAME).read_text()
     assert 'id="sec-selection"' in html and sel.ref in html
     assert "Missing stages in this chain: <b>evaluate</b>" in html   # selection is optional
+
+
+def test_a_store_with_a_simulate_artifact_gets_the_closed_loop_section(chain, tmp_path,
+                                                                       capsys):
+    """The simulate artifact on the chain's models joins the chain behind the newest
+    evaluate: its tables.md tables, its three figures (the GIF too), its reproducing
+    command, which rebuilds it; a chain behind an earlier stage does not show it."""
+    import polars as pl
+
+    root = tmp_path / "art"
+    shutil.copytree(chain, root)
+    assert _run("run", "simulate", "--artifacts", root, *TRAIN, *SIMULATE) == 0
+    store = ArtifactStore(root)
+    sim = store.latest("simulate")
+    c = resolve_chain(store)
+    assert c.target.stage == "evaluate" and c.artifacts["simulate"] == [sim]
+    assert c.display_order()[-2:] == ["evaluate", "simulate"] and not c.missing
+    assert _run("report", "--artifacts", root, "--out", tmp_path / "page") == 0
+    html = (tmp_path / "page" / PAGE_NAME).read_text()
+    assert 'id="sec-simulate"' in html and 'href="#sec-simulate">closed loop<' in html
+    section = html.split('id="sec-simulate"', 1)[1]
+    assert sim.ref in section and "held out, no setting was chosen on it" in section
+    summary = json.loads((store.path("simulate", sim.fingerprint) / "summary.json")
+                         .read_text())
+    table = section.split('id="sim-0"', 1)[1].split("</table>", 1)[0]
+    rows = [summary["runs"][k] for k in summary["experiments"]["main"]]
+    assert table.count("<tr>") == 1 + len(rows) == 7                 # header + every planner
+    for row in rows:
+        cells = table.split(f"<td>{row['label']}</td>", 1)[1].split("</tr>", 1)[0]
+        assert f">{fmt(row['progress'])}<" in cells and f">{fmt(row['score'])}<" in cells
+    assert 'id="sim-1"' in section                                    # the replan table
+    for name, mime in (("rollouts.png", "png"), ("rollout.gif", "gif"),
+                       ("metric_distributions.png", "png")):
+        assert name in sim.files
+        assert re.search(rf'<img src="data:image/{mime};base64,[^"]+" alt="{name}">', section)
+    metrics = pl.read_parquet(store.path("simulate", sim.fingerprint) / "metrics.parquet")
+    assert metrics.height == 3 * len(summary["runs"]) and 'metrics.parquet">' in section
+    command, _ = reproduce(store, sim)
+    assert command in unescape(section) and "simulate.models=train@" in command
+    capsys.readouterr()
+    assert main(shlex.split(command)[1:] + ["--no-progress"]) == 0, command
+    assert f"{sim.ref}: cache hit" in capsys.readouterr().out
+    stats = store.latest("stats")
+    assert "simulate" not in resolve_chain(store, stats.ref).artifacts
 
 
 # --- in a real browser -------------------------------------------------------------------

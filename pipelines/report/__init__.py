@@ -2,19 +2,21 @@
 
 The page (``index.html``) holds the lineage diagram, the curation accounting, the sample
 store with a gallery filterable by maneuver and split, the PCA analysis, the training curves,
-the evaluation tables (every experiment and metric of ``summary.json``, minADE by maneuver)
-and every figure the artifacts hold. Each section names its artifact's fingerprint, config
-and the `pipelines run` command that rebuilds it, and links to its Parquet / Zarr files with
-a polars snippet. Images are embedded as data URIs, the style and the filter script are
-inline: the page opens from disk, offline, with no request beyond itself. A chain with
-missing stages gives a page that names them.
+the evaluation tables (every experiment and metric of ``summary.json``, minADE by maneuver),
+the closed-loop tables and rollouts of a simulate artifact on the chain's models and data
+(chain.FOLLOWERS) and every figure the artifacts hold. Each section names its artifact's
+fingerprint, config and the `pipelines run` command that rebuilds it, and links to its
+Parquet / Zarr files with a polars snippet. Images are embedded as data URIs, the style and
+the filter script are inline: the page opens from disk, offline, with no request beyond
+itself. A chain with missing stages gives a page that names them.
 
     from pipelines.report import write_report
     path = write_report(ArtifactStore("artifacts"), Path("report"))            # newest chain
     path = write_report(store, Path("report"), "evaluate@94b8")                # behind one
 
 Modules: ``chain`` (which artifacts, how to rebuild each), ``sections`` (one per stage:
-``sections.data``, ``sections.fitting``, ``sections.evaluation`` on ``sections.common``),
+``sections.data``, ``sections.fitting``, ``sections.evaluation``, ``sections.simulate`` on
+``sections.common``),
 ``lineage`` (the SVG diagram), ``figures`` (matplotlib -> PNG data URIs), ``html``
 (escaping, tables, the page template ``page.html`` / ``page.css`` / ``page.js``).
 """
@@ -37,7 +39,8 @@ DEMO_PAGE_LIMIT_BYTES = 5_000_000
 """The stated size bound of the demo chain's page (tests/test_report.py checks a chain's)."""
 
 TITLES = {"curate": "curation", "features": "sample store", "stats": "stats", "pca": "PCA",
-          "latents": "latents", "train": "training", "evaluate": "evaluation"}
+          "latents": "latents", "train": "training", "evaluate": "evaluation",
+          "simulate": "closed loop"}
 
 
 def _overview(chain: Chain) -> str:
@@ -67,7 +70,7 @@ def _stage_section(ctx: sections.Context, stage: str) -> str:
     one: dict[str, Callable[[sections.Context, object], str]] = {
         "curate": sections.curation, "features": sections.sample_store,
         "stats": sections.stats, "pca": sections.pca, "latents": sections.latents,
-        "evaluate": sections.evaluation}
+        "evaluate": sections.evaluation, "simulate": sections.closed_loop}
     if stage == "train":
         return sections.training(ctx, ms)
     if stage in one:

@@ -13,6 +13,10 @@ ORDER = ("curate", "features", "stats", "pca", "latents", "train", "evaluate")
 """The stages of a full chain, upstream first (train holds several models)."""
 OPTIONAL = {"selection": "train"}
 """Stages a chain may hold, shown before the stage named (never reported missing)."""
+FOLLOWERS = ("simulate",)
+"""Stages that read a chain's models and no stage reads: shown after ORDER, never missing. A
+chain ending in train or evaluate holds the newest such artifact on its latents and
+features (one whose models are all in the chain first)."""
 SET_INPUTS = ("selection",)
 """Inputs chosen by a config value (`--set STAGE.selection=selection@FP`), not by --from."""
 
@@ -25,6 +29,7 @@ BUILD_HINT = {
     "train": "pipelines run train (and with --set train.goal=endpoint, --set "
              "train.model=bc_mlp: the three models evaluate needs)",
     "evaluate": "pipelines run evaluate",
+    "simulate": "pipelines run simulate",
 }
 
 
@@ -59,6 +64,7 @@ class Chain:
         for stage, before in OPTIONAL.items():
             if stage in self.artifacts:
                 order.insert(order.index(before), stage)
+        order += [s for s in FOLLOWERS if s in self.artifacts]
         return order + sorted(s for s in self.artifacts if s not in order)
 
 
@@ -82,6 +88,26 @@ def _sibling_models(store: ArtifactStore, model: Manifest) -> list[Manifest]:
     return sorted(newest.values(), key=lambda m: (m.created_dt, m.fingerprint))
 
 
+def _followers(store: ArtifactStore, artifacts: dict[str, list[Manifest]]
+               ) -> dict[str, list[Manifest]]:
+    """{FOLLOWERS stage: [the artifact the chain shows]} (see FOLLOWERS)."""
+    present = store.stages()
+    upstream = {s: {m.fingerprint for m in artifacts.get(s, [])} for s in ("latents",
+                                                                           "features")}
+    models = {m.fingerprint for m in artifacts.get("train", [])}
+    out = {}
+    for stage in FOLLOWERS:
+        if stage in artifacts or stage not in present or not upstream["latents"]:
+            continue
+        ms = [m for m in store.list_stage(stage)
+              if all(m.inputs.get(s) in fps for s, fps in upstream.items() if fps)]
+        if ms:
+            out[stage] = [max(ms, key=lambda m: (
+                all(fp in models for k, fp in m.inputs.items() if k.startswith("train.")),
+                m.created_dt, m.fingerprint))]
+    return out
+
+
 def resolve_chain(store: ArtifactStore, ref: str | None = None) -> Chain:
     """The chain behind ``ref`` ("STAGE" or "STAGE@FP"), or behind the newest artifact of the
     furthest stage present (with no evaluate artifact: the newest models on one latents
@@ -102,6 +128,8 @@ def resolve_chain(store: ArtifactStore, ref: str | None = None) -> Chain:
                 found.setdefault(stage, {})[fp] = m
     artifacts = {s: sorted(ms.values(), key=lambda m: (m.created_dt, m.fingerprint))
                  for s, ms in found.items()}
+    if target.stage in ("train", "evaluate"):
+        artifacts |= _followers(store, artifacts)
     missing = tuple(s for s in ORDER if s not in artifacts)
     return Chain(store, target, artifacts, missing, tuple(sorted(set(dangling))))
 
@@ -161,9 +189,9 @@ def reproduce(store: ArtifactStore, m: Manifest) -> tuple[str, bool]:
         sets = _section_overrides(m.stage, m.config, defaults[m.stage])
     else:
         sets = []
-    if m.stage == "evaluate":  # its models, named (found by the [train] config otherwise)
+    if m.stage in ("evaluate", "simulate"):  # its models, named (else found by [train])
         models = [f"train@{fp}" for key, fp in sorted(refs.items()) if key.startswith("train.")]
-        sets += [f"evaluate.models={','.join(models)}"] if models else []
+        sets += [f"{m.stage}.models={','.join(models)}"] if models else []
     sets += chosen
     parts += [x for s in sets for x in ("--set", s)]
     try:
