@@ -61,8 +61,8 @@ class TrackerConfig:
     """
 
     omega: float = 2.0
-    lookahead_s: float = 1.0
-    lookahead_min_m: float = 4.0
+    lookahead_s: float = 0.5
+    lookahead_min_m: float = 2.5
     lookahead_max_m: float = 25.0
     smooth_window: int = 9
     smooth_order: int = 3

@@ -78,6 +78,9 @@ class World:
         if t.num_steps < cur + 1 + FUTURE_STEPS:
             raise SimError(f"the scenario has {t.num_steps} steps; a rollout from step {cur} "
                            f"needs {cur + 1 + FUTURE_STEPS}")
+        if scenario.map_features.num_features == 0:
+            raise SimError("the scenario has no map: the planners would have no map input and "
+                           "off-road could not be judged")
         if not (0 <= ego < t.num_tracks and t.valid[ego, cur]):
             raise SimError(f"ego track {ego} is not valid at the current step {cur}")
         h0 = float(_wrap(np.float64(t.heading[ego, cur])))

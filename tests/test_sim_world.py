@@ -99,3 +99,16 @@ def test_a_short_scenario_is_a_reason_not_a_crash(scenarios):
                                                            "velocity_y", "valid")})
     with pytest.raises(SimError, match="50 steps"):
         World.build(replace(sc, tracks=cut), int(sc.sdc_track_index), FeatureConfig())
+
+
+def test_a_scenario_without_a_map_is_a_reason(scenarios):
+    from dataclasses import replace
+
+    sc = scenarios[3]
+    m = sc.map_features
+    empty = replace(m, **{f: getattr(m, f)[:0] for f in ("feature_id", "kind", "type_code",
+                                                         "speed_limit_mph", "interpolating")},
+                    point_offsets=m.point_offsets[:1])
+    assert empty.num_features == 0
+    with pytest.raises(SimError, match="no map"):
+        World.build(replace(sc, map_features=empty), int(sc.sdc_track_index), FeatureConfig())

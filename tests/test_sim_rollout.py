@@ -1,0 +1,105 @@
+"""sim.rollout + sim.metrics end to end on synthetic store samples: the expert follows the
+log, a planner that brakes makes no progress, one that steers off the road is flagged within
+1 s of leaving it, and rollouts are deterministic."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from features.config import FeatureConfig
+from features.extract import extract_sample
+from sim import planners
+from sim.metrics import rollout_batch, rollout_metrics
+from sim.rollout import SimConfig, initial_state, simulate
+from sim.world import World
+from womd_curation.decode import decode_scenario
+from womd_curation.synthetic import SyntheticConfig, make_scenario
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    config = SyntheticConfig(num_scenarios=24, seed=11)
+    worlds, samples = [], []
+    for i in range(24):
+        sc = decode_scenario(make_scenario(config, i).SerializeToString(deterministic=True))
+        ego = int(sc.sdc_track_index)
+        if not sc.tracks.valid[ego, 10:].all():
+            continue
+        worlds.append(World.build(sc, ego, FeatureConfig()))
+        samples.append(extract_sample(sc, ego, FeatureConfig()))
+    start = {k: np.stack([s[k] for s in samples]) for k in samples[0]}
+    moving = np.linalg.norm(start["future"][:, -1], axis=-1) > 20.0
+    assert moving.sum() >= 8
+    return [w for w, m in zip(worlds, moving) if m], {k: v[moving] for k, v in start.items()}
+
+
+def _score(out, start):
+    return rollout_metrics(out.states, np.ones(out.states.shape[:2], bool),
+                           rollout_batch(start, slice(None)))
+
+
+def test_the_expert_follows_the_log(scenes):
+    worlds, start = scenes
+    out = simulate(worlds, start, planners.log_replay)
+    m = _score(out, start)
+    assert out.plans.shape == (len(worlds), 8, 80, 2)
+    np.testing.assert_allclose(out.plans[:, 0], start["future"], atol=1e-6)
+    assert m["ade"].max() < 0.2 and m["progress"].min() > 0.98
+    assert not m["offroad"].any() and not m["kinematic_infeasible"].any()
+    assert (m["score"] > 0.9).mean() > 0.9
+
+
+def test_a_planner_that_brakes_makes_no_progress(scenes):
+    worlds, start = scenes
+
+    def brake(samples, replan):     # stay where you are
+        return np.zeros_like(samples["future"], dtype=np.float64)
+
+    out = simulate(worlds, start, brake)
+    m = _score(out, start)
+    assert (out.states[:, -1, 3] < 1e-6).all()                       # stopped, never reversed
+    assert (np.diff(out.states[:, :, 0], axis=1) >= -1e-9).all()
+    assert (m["progress"] < 0.2).all() and (m["score"] == 0).all()
+
+
+def test_a_planner_that_steers_off_the_road_is_flagged_within_a_second(scenes):
+    worlds, start = scenes
+
+    def veer(samples, replan):      # a constant left curve at the current speed
+        v = np.hypot(*samples["ego_history"][:, -1, 4:6].T)[:, None]
+        s = v * 0.1 * np.arange(1, 81)
+        r = 15.0
+        return np.stack([r * np.sin(s / r), r * (1 - np.cos(s / r))], axis=-1)
+
+    out = simulate(worlds, start, veer, SimConfig(replan_every=80))
+    m = _score(out, start)
+    flagged = m["offroad"]
+    assert flagged.mean() > 0.5
+    # the first off-road step comes within 10 steps of the centre first crossing a road edge
+    from models.geometry import edge_signed_distance
+    import torch
+
+    b = rollout_batch(start, slice(None))
+    from models.safety import edge_inputs
+
+    lines, valid, before, after = edge_inputs(b, 3.0)
+    centre = edge_signed_distance(torch.as_tensor(out.states[..., :2]), lines, valid, before,
+                                  after).numpy()
+    for i in np.flatnonzero(flagged):
+        crossed = np.flatnonzero(centre[i] > 0)
+        if crossed.size:
+            first_flag = int(np.argmax(m["step_offroad"][i]))
+            assert first_flag <= crossed[0] + 10
+
+
+def test_rollouts_are_deterministic(scenes):
+    worlds, start = scenes
+    a = simulate(worlds[:3], {k: v[:3] for k, v in start.items()}, planners.constant_velocity,
+                 SimConfig(agents="idm"))
+    b = simulate(worlds[:3], {k: v[:3] for k, v in start.items()}, planners.constant_velocity,
+                 SimConfig(agents="idm"))
+    np.testing.assert_array_equal(a.states, b.states)
+    np.testing.assert_array_equal(a.agents_xy, b.agents_xy)
+    np.testing.assert_allclose(initial_state(start)[:, 3],
+                               np.hypot(*start["ego_history"][:, -1, 4:6].T))
