@@ -5,7 +5,8 @@ The embedded default is small enough for a laptop: synthetic scenarios for `trai
 again, from another seed: the split the tables are scored on, no setting was chosen on it),
 the data stages on a 2-worker LocalCluster, then the demo configuration of the planner
 (route and endpoint diffusion models and the BC-MLP baseline, `train.preset = "demo"`) and
-every evaluation experiment on `heldout`. `--scale` multiplies the scenarios and the
+every evaluation experiment on `heldout`, and the closed-loop simulation of every planner
+on `heldout`. `--scale` multiplies the scenarios and the
 training steps.
 """
 
@@ -15,12 +16,14 @@ import json
 from pathlib import Path
 
 from models.config import DEMO_STEPS
-from pipelines.artifacts import ArtifactStore
+from pipelines.artifacts import ArtifactStore, Manifest
 from pipelines.config import load_config
 from pipelines.evaluation.tables import (experiment_tables, guidance_headline, guidance_tables,
                                          safety_line)
 from pipelines.execution import Execution, shared_clients
 from pipelines.plots import plot_store_samples
+from pipelines.simulation.runs import all_runs, sim_runs
+from pipelines.simulation.tables import closed_vs_open, open_loop_min_ade
 from pipelines.stages import STAGES
 from pipelines.stages import train as train_stage
 from pipelines.stages.base import RunContext
@@ -101,7 +104,28 @@ def _summary(ctx: RunContext, manifests: dict, figures: list[Path]) -> list[str]
         if guided:
             lines += ["", guidance_tables(guided, runs, k, e.config["guidance_chosen"],
                                           headline=False)]
+    if "simulate" in manifests and "evaluate" in manifests:
+        lines += [""] + _simulate_summary(ctx, manifests["simulate"], manifests["evaluate"])
     return lines
+
+
+def _simulate_summary(ctx: RunContext, sim: Manifest, ev: Manifest) -> list[str]:
+    """The closed-loop lines: what ran, the non-reactive table beside open-loop minADE."""
+    root = ctx.store.path("simulate", sim.fingerprint)
+    c = sim.counts
+    summary = json.loads((root / "summary.json").read_text())
+    plan = {name: [r for r in all_runs(sim_runs(sim.config)) if r.key in keys]
+            for name, keys in summary["experiments"].items()}
+    open_loop = open_loop_min_ade(json.loads((ctx.store.path("evaluate", ev.fingerprint)
+                                              / "summary.json").read_text()),
+                                  ev.config["k"], sim.config["guidance_weight"])
+    failed = f" ({c['failed']} rollouts not run: see tables.md)" if c["failed"] else ""
+    parts = ", ".join(f"{k} {v:.0f} s" for k, v in c["seconds"].items())
+    return [f"simulate  {c['samples']} {c['split']} samples closed loop, {c['runs']} runs, "
+            f"{c['rollouts']} rollouts{failed}; built in {sim.wall_time_s:.0f} s ({parts}); "
+            f"{root / 'tables.md'}",
+            "          figures: " + ", ".join(str(root / f) for f in c["figures"]), "",
+            closed_vs_open(summary["runs"], plan, open_loop, ev.config["k"])]
 
 
 def run_demo(out: Path, scenarios: int = DEMO_SCENARIOS, workers: int = 2, scale: float = 1.0,
@@ -111,7 +135,8 @@ def run_demo(out: Path, scenarios: int = DEMO_SCENARIOS, workers: int = 2, scale
     shards = _make_shards(out / "shards", max(8, round(scenarios * scale)))
     steps = steps or max(1, round(DEMO_STEPS * scale))
     config = load_config(None, ["train.preset=demo", f"train.steps={steps}",
-                                f"evaluate.split={SCORED_SPLIT}"])
+                                f"evaluate.split={SCORED_SPLIT}",
+                                f"simulate.split={SCORED_SPLIT}"])
     ctx = RunContext(store=ArtifactStore(out / "artifacts"), config=config,
                      execution=Execution(workers=workers), input=str(shards))
     manifests: dict = {}

@@ -8,7 +8,8 @@ from pipelines.cli import main
 def test_demo_runs_every_stage_and_summarises(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path), "--scenarios", "48", "--steps", "30", "--workers", "1"]) == 0
     out = capsys.readouterr().out
-    for stage in ("curate@", "features@", "stats@", "pca@", "latents@", "train@", "evaluate@"):
+    for stage in ("curate@", "features@", "stats@", "pca@", "latents@", "train@", "evaluate@",
+                  "simulate@"):
         assert stage in out
     assert "records read" in out and "samples written" in out and "of the variance" in out
     assert len(list((tmp_path / "figures").glob("sample_*.png"))) == 6
@@ -26,6 +27,13 @@ def test_demo_runs_every_stage_and_summarises(tmp_path, capsys):
     assert "## guidance, all costs" in out and "## guidance, no oracle input" in out
     for figure in ("fanout.png", "sampler_sweep.png", "error_by_maneuver.png", "loss_curve.png"):
         assert figure in out
+    closed = [x for x in out.splitlines() if x.startswith("simulate  ")]
+    assert len(closed) == 1 and " heldout samples closed loop, 16 runs" in closed[0]
+    assert "| planner | collision or off-road | progress | log ADE (m) | composite | " \
+           "open-loop minADE, K = 20 (m) |" in out
+    assert "| log replay |" in out and "| diffusion guided (cost) |" in out
+    assert "rollouts.png" in out and "rollout.gif" in out
     # a second run is all cache hits
     assert main(["demo", "--out", str(tmp_path), "--scenarios", "48", "--steps", "30", "--workers", "1"]) == 0
-    assert capsys.readouterr().out.count("cache hit") == 5 + 3 + 1  # 3 models, 1 evaluation
+    assert capsys.readouterr().out.count("cache hit") == 5 + 3 + 1 + 1  # 3 models, evaluate,
+    # simulate

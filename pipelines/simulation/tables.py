@@ -4,6 +4,7 @@ that ran (status "ok"); the rollouts that did not run are counted, with their re
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 import polars as pl
@@ -76,7 +77,45 @@ def sim_tables(summary: dict[str, dict], plan: dict[str, list[SimRun]]) -> str:
     reasons: dict[str, int] = {}
     for s in summary.values():
         for why, n in s["reasons"].items():
-            reasons[why] = reasons.get(why, 0) + n
+            kind = re.sub(r"\d+", "N", why)        # one line per kind of reason
+            reasons[kind] = reasons.get(kind, 0) + n
     if reasons:
-        out += ["Rollouts not run: " + "; ".join(f"{n} x {why}" for why, n in reasons.items())]
+        out += ["Rollouts not run (every reason is in metrics.parquet's `status`): "
+                + "; ".join(f"{n} x {why}" for why, n in reasons.items())]
     return "\n".join(out).rstrip()
+
+
+def open_loop_min_ade(evaluate_summary: dict[str, Any], k: int, guidance_weight: float
+                      ) -> dict[str, float | None]:
+    """{simulate planner: evaluate's minADE at K = k} of the same planner open loop (the
+    ground truth for the expert; the no-oracle guided run at `guidance_weight`)."""
+    out: dict[str, float | None] = {}
+    for row in evaluate_summary["runs"].values():
+        if row["k"] != k or row["goal"] not in ("-", "none", "route"):
+            continue
+        guided, costs = row.get("guidance") or 0.0, row.get("guidance_costs")
+        name = {"ground_truth": "log_replay", "constant_velocity": "constant_velocity",
+                "bc_mlp": "bc_mlp"}.get(row["method"])
+        if row["method"] == "diffusion" and row["sampler"] == "ddim":
+            if not guided and row["num_steps"] == 100 and row["goal"] == "route":
+                name = "diffusion"
+            elif guided == guidance_weight and costs == "no_oracle":
+                name = "diffusion_guided"
+        if name is not None and name not in out:
+            out[name] = row["min_ade"]
+    return out
+
+
+def closed_vs_open(summary: dict[str, dict], plan: dict[str, list[SimRun]],
+                   open_loop: dict[str, float | None], k: int) -> str:
+    """Markdown: the non-reactive main runs closed loop beside each planner's open-loop
+    minADE (evaluate, K = k)."""
+    keys = [r.key for r in plan["main"] if r.agents == plan["main"][0].agents]
+    lines = [f"| planner | collision or off-road | progress | log ADE (m) | composite | "
+             f"open-loop minADE, K = {k} (m) |", "|---|---|---|---|---|---|"]
+    for key in keys:
+        s = summary[key]
+        lines.append(f"| {s['label']} | {fmt(s['collision_or_offroad'])} | "
+                     f"{fmt(s['progress'])} | {fmt(s['ade'])} | {fmt(s['score'])} | "
+                     f"{fmt(open_loop.get(s['planner']))} |")
+    return "\n".join(lines)
