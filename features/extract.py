@@ -192,8 +192,36 @@ def agent_tracks(scenario: Scenario, ego_track_index: int, config: FeatureConfig
     return _select_agents(t, e, cur, c0 * dx + s0 * dy, -s0 * dx + c0 * dy, config)
 
 
+def _eval_arrays(out: dict[str, np.ndarray], scene: Scene, t, e: int, sel: np.ndarray,
+                 cur: int, pose: tuple[float, float, float], to_ego,
+                 config: FeatureConfig) -> None:
+    """The evaluation-only arrays: the agents' logged futures, the ego's size, the drivable
+    lanes and road edges near the ego (with heights and the edges' continuations)."""
+    x0, y0, h0 = pose
+    _eval_agents(out, t, sel, cur, h0, to_ego)
+    out["eval_ego_size"][:] = (t.length[e, cur], t.width[e, cur])
+    origin = np.array([x0, y0])
+    ground = float(t.z[e, cur]) - 0.5 * float(t.height[e, cur])
+    ground = ground if np.isfinite(ground) else 0.0
+    for (name, num), poly, r in zip((("eval_lanes", EVAL_LANES), ("eval_road_edges",
+                                     EVAL_ROAD_EDGES)), scene.eval_polylines, (0, 1)):
+        pts, ends, ends_valid, radius = _eval_pieces(poly, origin, num, config, heights=r == 1)
+        n = len(pts)
+        if n:
+            out[name][:n] = np.stack(to_ego(pts[..., 0], pts[..., 1]), axis=-1)
+            out[f"{name}_valid"][:n] = True
+        if r == 1 and n:
+            out["eval_road_edges_z"][:n] = pts[..., 2] - ground
+            ex, ey = to_ego(ends[..., 0], ends[..., 1])
+            out["eval_road_edges_ends"][:n] = np.where(
+                ends_valid[..., None], np.stack([ex, ey, ends[..., 2] - ground], -1), 0.0)
+            out["eval_road_edges_ends_valid"][:n] = ends_valid
+        out["eval_map_radius"][r] = radius
+
+
 def extract_sample(scenario: Scenario, ego_track_index: int, config: FeatureConfig,
-                   scene: Scene | None = None) -> dict[str, np.ndarray]:
+                   scene: Scene | None = None, eval_arrays: bool = True
+                   ) -> dict[str, np.ndarray]:
     """The sample of one ego track: a dict name -> array as in ``sample_arrays(config)``.
 
     Args:
@@ -202,6 +230,8 @@ def extract_sample(scenario: Scenario, ego_track_index: int, config: FeatureConf
         config: the feature parameters.
         scene: ``prepare_scene(scenario, config)``, to share its work between the egos of
             one scenario; built here when None.
+        eval_arrays: False leaves the evaluation-only arrays (``eval_*``) zero: a planner
+            input needs none of them (the closed-loop simulator builds one per replan).
 
     Raises:
         ValueError: the index names no track, or the ego is not valid with a finite state at
@@ -264,26 +294,8 @@ def extract_sample(scenario: Scenario, ego_track_index: int, config: FeatureConf
                            parked], axis=1)
         out["agents"][:n] = agents
         out["agents_valid"][:n] = True
-    _eval_agents(out, t, sel, cur, h0, to_ego)
-    out["eval_ego_size"][:] = (t.length[e, cur], t.width[e, cur])
-    origin = np.array([x0, y0])
-    ground = float(t.z[e, cur]) - 0.5 * float(t.height[e, cur])
-    ground = ground if np.isfinite(ground) else 0.0
-    for (name, num), poly, r in zip((("eval_lanes", EVAL_LANES), ("eval_road_edges",
-                                     EVAL_ROAD_EDGES)), scene.eval_polylines, (0, 1)):
-        pts, ends, ends_valid, radius = _eval_pieces(poly, origin, num, config, heights=r == 1)
-        n = len(pts)
-        if n:
-            out[name][:n] = np.stack(to_ego(pts[..., 0], pts[..., 1]), axis=-1)
-            out[f"{name}_valid"][:n] = True
-        if r == 1 and n:
-            out["eval_road_edges_z"][:n] = pts[..., 2] - ground
-            ex, ey = to_ego(ends[..., 0], ends[..., 1])
-            out["eval_road_edges_ends"][:n] = np.where(
-                ends_valid[..., None], np.stack([ex, ey, ends[..., 2] - ground], -1), 0.0)
-            out["eval_road_edges_ends_valid"][:n] = ends_valid
-        out["eval_map_radius"][r] = radius
-
+    if eval_arrays:
+        _eval_arrays(out, scene, t, e, sel, cur, (x0, y0, h0), to_ego, config)
     # Map.
     pts, dirs, attrs = scene.polylines.nearest_pieces(
         np.array([x0, y0]), config.num_map_polylines, config.points_per_polyline,

@@ -143,10 +143,12 @@ class World:
         arrays["valid"][idx, rows] = valid
 
     def sample_at(self, step: int, ego: np.ndarray, agents: tuple[np.ndarray, ...] | None
-                  = None, scene: Scene | None = None) -> tuple[dict[str, np.ndarray], Pose]:
+                  = None, scene: Scene | None = None, eval_arrays: bool = False
+                  ) -> tuple[dict[str, np.ndarray], Pose]:
         """(the planner input at `step`: a sample as the store holds it, its frame in the
         scene frame). Arguments as :meth:`scenario_at`; `scene`: a prepared scene of the
-        same scenario at `step` whose map to reuse (see :func:`scene_at`)."""
+        same scenario at `step` whose map to reuse (see :func:`scene_at`); `eval_arrays`:
+        also the evaluation-only arrays (no planner reads them; zeros when False)."""
         sc = self.scenario_at(step, ego, agents)
         prepared = prepare_scene(sc, self.config) if scene is None else Scene(
             sc, self.config, scene.polylines)
@@ -154,7 +156,7 @@ class World:
             for name in ("eval_polylines", "lanes"):
                 if name in scene.__dict__:
                     prepared.__dict__[name] = scene.__dict__[name]
-        sample = extract_sample(sc, self.ego, self.config, prepared)
+        sample = extract_sample(sc, self.ego, self.config, prepared, eval_arrays)
         t = sc.tracks
         world = Pose(float(t.x[self.ego, step]), float(t.y[self.ego, step]),
                      float(_wrap(np.float64(t.heading[self.ego, step]))))

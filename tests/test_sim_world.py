@@ -28,12 +28,19 @@ def test_at_the_current_step_the_input_is_the_store_sample_exactly(scenarios):
     config = FeatureConfig()
     for sc in scenarios:
         w = _world(sc, config)
-        sample, pose = w.sample_at(w.start, np.zeros((0, 4)))
+        sample, pose = w.sample_at(w.start, np.zeros((0, 4)), eval_arrays=True)
         stored = extract_sample(sc, int(sc.sdc_track_index), config)
         assert sample.keys() == stored.keys()
         for name in stored:
             np.testing.assert_array_equal(sample[name], stored[name], err_msg=name)
         assert pose == Pose(0.0, 0.0, 0.0)
+        # what the planners read is the same without the evaluation-only arrays
+        lean, _ = w.sample_at(w.start, np.zeros((0, 4)))
+        for name in stored:
+            if name.startswith("eval_"):
+                assert not lean[name].any(), name
+            else:
+                np.testing.assert_array_equal(lean[name], stored[name], err_msg=name)
 
 
 def test_a_later_input_is_built_from_the_simulated_past_in_its_frame(scenarios):

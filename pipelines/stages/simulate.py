@@ -40,6 +40,10 @@ from pipelines.stages import curate, evaluate, latents as latents_stage, samples
 from pipelines.stages import features as features_stage
 from pipelines.stages.base import RunContext, StageError, build_artifact
 from pipelines.stages.curate import read_ipc
+from sim.agents import IDMConfig
+from sim.dynamics import BicycleLimits
+from sim.metrics import ClosedLoopConfig
+from sim.tracker import TrackerConfig
 from womd_curation import storage
 
 STAGE = "simulate"
@@ -109,6 +113,9 @@ def setup(ctx: RunContext) -> Setup:
     guidance = guidance_config(ev, "no_oracle")
     config["sampling"] = {k: ev[k] for k in ("eta", "clip_sample", "init_noise_scale")}
     config["guidance"] = asdict(guidance)
+    # the simulator's own settings are fingerprinted too: a changed gain is a new artifact
+    config["simulator"] = {"tracker": asdict(TrackerConfig()), "limits": asdict(BicycleLimits()),
+                           "idm": asdict(IDMConfig()), "metrics": asdict(ClosedLoopConfig())}
     inputs = {latents_stage.STAGE: latents.fingerprint,
               samples.FEATURES_STAGE: features.fingerprint,
               **{f"{train.STAGE}.{v}": m.fingerprint for v, m in models.items()}}
