@@ -4,6 +4,8 @@ log, a planner that brakes makes no progress, one that steers off the road is fl
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -103,3 +105,41 @@ def test_rollouts_are_deterministic(scenes):
     np.testing.assert_array_equal(a.agents_xy, b.agents_xy)
     np.testing.assert_allclose(initial_state(start)[:, 3],
                                np.hypot(*start["ego_history"][:, -1, 4:6].T))
+
+
+SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "womd_samples"
+
+
+@pytest.fixture(scope="module")
+def real():
+    from womd_curation import iter_scenarios
+    from womd_curation.curation import CurationConfig, curate_scenario
+
+    paths = [SAMPLES / "motion_data_one_scenario.tfrecord",
+             *sorted((SAMPLES / "scenarionet").glob("*.tfrecord"))]
+    if len(paths) < 5 or not all(p.exists() for p in paths):
+        pytest.skip(f"the real WOMD samples are not at {SAMPLES} (see its README.md)")
+    worlds, samples = [], []
+    for p in paths:
+        for rec in iter_scenarios(str(p)):
+            for row in curate_scenario(rec.scenario, CurationConfig(ego="tracks_to_predict")):
+                if row["kept"]:
+                    ego = row["ego_track_index"]
+                    worlds.append(World.build(rec.scenario, ego, FeatureConfig()))
+                    samples.append(extract_sample(rec.scenario, ego, FeatureConfig()))
+    assert len(worlds) == 22
+    return worlds, {k: np.stack([s[k] for s in samples]) for k in samples[0]}
+
+
+def test_the_expert_drives_the_real_scenes_as_logged(real):
+    """The 22 real egos, the log through the tracker and the bicycle, replanning every 1 s:
+    no collision, progress 1, centimetres from the log; off-road only the ego that turns into
+    a driveway across a road edge (the open-loop floor's one)."""
+    worlds, start = real
+    out = simulate(worlds, start, planners.log_replay)
+    full = start["future_valid"].all(-1)
+    m = _score(out, start)
+    assert not m["collision"].any()
+    assert m["progress"][full].min() > 0.98
+    assert np.median(m["ade"][full]) < 0.1
+    assert m["offroad"].sum() <= 1
