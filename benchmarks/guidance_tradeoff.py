@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import sys
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -36,11 +35,9 @@ from _cli import parser
 
 
 def store_config(features: Path) -> FeatureConfig:
-    """The features config the artifact was built with (where its goal points are), from its
-    manifest; keys it predates take their defaults."""
-    config = json.loads((features / "manifest.json").read_text())["config"]
-    known = {f.name for f in fields(FeatureConfig)}
-    return FeatureConfig.from_mapping({k: v for k, v in config.items() if k in known})
+    """The features config the artifact was built with (where its goal points are)."""
+    return FeatureConfig.from_stored(json.loads((features / "manifest.json").read_text())
+                                     ["config"])
 
 
 def main() -> None:

@@ -130,6 +130,14 @@ class FeatureConfig:
         kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         return cls(**kwargs)
 
+    @classmethod
+    def from_stored(cls, d: Mapping[str, Any]) -> FeatureConfig:
+        """The config a stored artifact was built with (its manifest's ``config``): keys it
+        predates take their defaults, keys this version no longer has are ignored (they did
+        not change what it holds). Raises ValueError on a bad value."""
+        known = {f.name for f in fields(cls)}
+        return cls.from_mapping({k: v for k, v in d.items() if k in known})
+
     def to_dict(self) -> dict[str, Any]:
         """Plain values (tuples as lists), e.g. for a manifest."""
         return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v

@@ -136,3 +136,16 @@ def test_history_before_step_zero_and_gaps():
 ])
 def test_classify_maneuver(disp, dh, expect):
     assert classify_maneuver(np.array(disp), dh, 1.0, 1.5) == expect
+
+
+def test_a_stored_config_is_read_with_defaults_and_without_retired_keys():
+    from features.config import FeatureConfig
+
+    stored = {"num_agents": 8, "a_key_this_version_retired": 3}     # and no other key
+    assert FeatureConfig.from_stored(stored) == FeatureConfig(num_agents=8)
+    import pytest
+
+    with pytest.raises(ValueError):
+        FeatureConfig.from_mapping(stored)                             # a user's table: strict
+    with pytest.raises(ValueError, match="num_agents"):
+        FeatureConfig.from_stored({"num_agents": -1})

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -186,10 +186,8 @@ def _predictor(run: RunSpec, loaded: dict[str, Any], config: dict[str, Any],
 
 def feature_config(features: Manifest) -> FeatureConfig:
     """The features config a store was built with (keys it predates: their defaults)."""
-    known = {f.name for f in fields(FeatureConfig)}
     try:
-        return FeatureConfig.from_mapping({k: v for k, v in features.config.items()
-                                           if k in known})
+        return FeatureConfig.from_stored(features.config)
     except (TypeError, ValueError) as e:
         raise StageError(f"{features.ref}: its features config: {e}") from None
 
