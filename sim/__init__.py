@@ -5,7 +5,8 @@
 - :mod:`sim.tracker`: pure pursuit + a PD speed controller that turns a plan into actions;
 - :mod:`sim.agents`: reactive agents (IDM along their logged paths);
 - :mod:`sim.metrics`: per-rollout closed-loop metrics (waymax- and nuPlan-style);
-- :mod:`sim.world`: the simulated scene built from the stored samples;
+- :mod:`sim.world`: a decoded scenario to drive, and the planner input built from the
+  simulated state by the store's own feature code;
 - :mod:`sim.planners`: the planners the simulator drives;
 - :mod:`sim.rollout`: the closed loop (replan, track, step, agents).
 
