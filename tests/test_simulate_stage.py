@@ -81,7 +81,7 @@ def test_simulate_writes_rollouts_metrics_and_tables(trained, capsys):
     assert (offroad_steps["step_offroad"] == offroad_steps["offroad"]).all()
     tables = (d / "tables.md").read_text()
     assert "non-reactive agents (log replay)" in tables and "reactive agents (IDM)" in tables
-    assert "Replan period" in tables
+    assert "### Replan period, non-reactive agents (log replay)" in tables
     summary = json.loads((d / "summary.json").read_text())
     assert set(summary["seconds"]) >= {"features", "planning", "dynamics"}
     capsys.readouterr()

@@ -71,7 +71,8 @@ def sim_tables(summary: dict[str, dict], plan: dict[str, list[SimRun]]) -> str:
         out += [f"### Closed loop, {names.get(mode, mode)}, replanning every "
                 f"{r0.replan_every / 10:g} s", "", *_table(keys, summary, "planner"), ""]
     if plan.get("replan"):
-        out += ["### Replan period (non-reactive)", "",
+        mode = names.get(plan["replan"][0].agents, plan["replan"][0].agents)
+        out += [f"### Replan period, {mode}", "",
                 *_table([r.key for r in plan["replan"]], summary, "planner, period (steps)"),
                 ""]
     reasons: dict[str, int] = {}
