@@ -13,8 +13,6 @@ Targets (issue 30): collision <= 2 %, off-road (the road-edge rule) <= 4 %, unco
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -22,18 +20,14 @@ import torch
 from features import FeatureConfig, extract_sample
 from models.safety import SafetyConfig, ego_history_xy, eval_batch, plan_heading, safety_metrics
 from womd_curation import iter_scenarios
-from womd_curation.curation import CurationConfig, curate_scenario
 from womd_curation.synthetic import SyntheticConfig, generate_shards
 
+from _egos import SAMPLES, SCENARIONET, kept_egos, real_paths, stack
+
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "womd_samples"
-SCENARIONET = SAMPLES / "scenarionet"
 DRIVEWAY = ("c403d5992cab9e0", 20)
 """The real ego that turns into a driveway across a road edge (its box 1.95 m beyond it)."""
 
-
-def _stack(samples: list[dict]) -> dict[str, np.ndarray]:
-    return {k: np.stack([s[k] for s in samples]) for k in samples[0]}
 
 
 def _floor(arrays: dict[str, np.ndarray], config: SafetyConfig = SafetyConfig()
@@ -47,20 +41,10 @@ def _floor(arrays: dict[str, np.ndarray], config: SafetyConfig = SafetyConfig()
 
 @pytest.fixture(scope="module")
 def real() -> tuple[dict[str, np.ndarray], list[tuple[str, int]]]:
-    paths = [SAMPLES / "motion_data_one_scenario.tfrecord",
-             *sorted(SCENARIONET.glob("*.tfrecord"))]
-    if not all(p.exists() for p in paths) or len(paths) < 5:
-        pytest.skip(f"the real WOMD samples are not at {SAMPLES} (see its README.md)")
-    samples, who = [], []
-    for p in paths:
-        for rec in iter_scenarios(str(p)):
-            for row in curate_scenario(rec.scenario, CurationConfig(ego="tracks_to_predict")):
-                if row["kept"]:
-                    samples.append(extract_sample(rec.scenario, row["ego_track_index"],
-                                                  FeatureConfig()))
-                    who.append((rec.scenario.scenario_id, int(row["ego_track_index"])))
-    assert len(samples) == 22
-    return _stack(samples), who
+    egos = kept_egos(real_paths(), "tracks_to_predict")
+    assert len(egos) == 22
+    return (stack([extract_sample(sc, e, FeatureConfig()) for sc, e in egos]),
+            [(sc.scenario_id, e) for sc, e in egos])
 
 
 @pytest.fixture(scope="module")
@@ -180,15 +164,10 @@ def synthetic(tmp_path_factory) -> dict[str, np.ndarray]:
     """The SDC samples of 60 generated scenarios (seed 7; a held-out set no model saw)."""
     root = tmp_path_factory.mktemp("floor")
     generate_shards(root, SyntheticConfig(num_scenarios=60, num_shards=1, seed=7))
-    samples = []
-    for p in sorted(root.glob("*.tfrecord*")):
-        for rec in iter_scenarios(str(p)):
-            for row in curate_scenario(rec.scenario, CurationConfig(ego="sdc")):
-                if row["kept"]:
-                    samples.append(extract_sample(rec.scenario, row["ego_track_index"],
-                                                  FeatureConfig()))
+    samples = [extract_sample(sc, e, FeatureConfig())
+               for sc, e in kept_egos(sorted(root.glob("*.tfrecord*")), "sdc")]
     assert len(samples) >= 40
-    return _floor(_stack(samples))
+    return _floor(stack(samples))
 
 
 def test_synthetic_logged_driving_is_safe_and_comfortable(synthetic):

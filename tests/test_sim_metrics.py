@@ -13,8 +13,6 @@ TTC when closing fast on an agent ahead; driving against the lane (direction com
 from __future__ import annotations
 
 import math
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -23,21 +21,17 @@ from features import FeatureConfig, extract_sample
 from features.schema import EVAL_ALL_M
 from models.geometry import box_corners
 from sim.metrics import ClosedLoopConfig, rollout_batch, rollout_metrics
-from womd_curation import iter_scenarios
-from womd_curation.curation import CurationConfig, curate_scenario
 from womd_curation.synthetic import SyntheticConfig, generate_shards
+
+from _egos import kept_egos, real_paths, stack
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 T = 80
 TIME = np.arange(1, T + 1) * 0.1
-SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "womd_samples"
 
 
 # ---------------------------------------------------------------- helpers
 
-
-def _stack(samples: list[dict]) -> dict[str, np.ndarray]:
-    return {k: np.stack([s[k] for s in samples]) for k in samples[0]}
 
 
 def _replay(arrays: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -120,15 +114,10 @@ def synthetic(tmp_path_factory) -> dict[str, np.ndarray]:
     """The SDC samples of 30 generated scenarios (seed 7, as the safety floor's)."""
     root = tmp_path_factory.mktemp("sim_metrics")
     generate_shards(root, SyntheticConfig(num_scenarios=30, num_shards=1, seed=7))
-    samples = []
-    for p in sorted(root.glob("*.tfrecord*")):
-        for rec in iter_scenarios(str(p)):
-            for row in curate_scenario(rec.scenario, CurationConfig(ego="sdc")):
-                if row["kept"]:
-                    samples.append(extract_sample(rec.scenario, row["ego_track_index"],
-                                                  FeatureConfig()))
+    samples = [extract_sample(sc, e, FeatureConfig())
+               for sc, e in kept_egos(sorted(root.glob("*.tfrecord*")), "sdc")]
     assert len(samples) >= 20
-    return _stack(samples)
+    return stack(samples)
 
 
 def test_the_logged_future_replayed_scores_as_the_log(synthetic):
@@ -162,19 +151,9 @@ def test_braking_to_a_stop_at_once_makes_no_progress(synthetic):
 
 @pytest.fixture(scope="module")
 def real() -> dict[str, np.ndarray]:
-    paths = [SAMPLES / "motion_data_one_scenario.tfrecord",
-             *sorted((SAMPLES / "scenarionet").glob("*.tfrecord"))]
-    if not all(p.exists() for p in paths) or len(paths) < 5:
-        pytest.skip(f"the real WOMD samples are not at {SAMPLES} (see its README.md)")
-    samples = []
-    for p in paths:
-        for rec in iter_scenarios(str(p)):
-            for row in curate_scenario(rec.scenario, CurationConfig(ego="tracks_to_predict")):
-                if row["kept"]:
-                    samples.append(extract_sample(rec.scenario, row["ego_track_index"],
-                                                  FeatureConfig()))
-    assert len(samples) == 22
-    return _stack(samples)
+    egos = kept_egos(real_paths(), "tracks_to_predict")
+    assert len(egos) == 22
+    return stack([extract_sample(sc, e, FeatureConfig()) for sc, e in egos])
 
 
 def test_real_logged_futures_replayed_score_as_the_log(real):

@@ -4,8 +4,6 @@ log, a planner that brakes makes no progress, one that steers off the road is fl
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -17,6 +15,8 @@ from sim.rollout import SimConfig, initial_state, simulate
 from sim.world import World
 from womd_curation.decode import decode_scenario
 from womd_curation.synthetic import SyntheticConfig, make_scenario
+
+from _egos import kept_egos, real_paths, stack
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +30,7 @@ def scenes():
             continue
         worlds.append(World.build(sc, ego, FeatureConfig()))
         samples.append(extract_sample(sc, ego, FeatureConfig()))
-    start = {k: np.stack([s[k] for s in samples]) for k in samples[0]}
+    start = stack(samples)
     moving = np.linalg.norm(start["future"][:, -1], axis=-1) > 20.0
     assert moving.sum() >= 8
     return [w for w, m in zip(worlds, moving) if m], {k: v[moving] for k, v in start.items()}
@@ -107,28 +107,12 @@ def test_rollouts_are_deterministic(scenes):
                                np.hypot(*start["ego_history"][:, -1, 4:6].T))
 
 
-SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "womd_samples"
-
-
 @pytest.fixture(scope="module")
 def real():
-    from womd_curation import iter_scenarios
-    from womd_curation.curation import CurationConfig, curate_scenario
-
-    paths = [SAMPLES / "motion_data_one_scenario.tfrecord",
-             *sorted((SAMPLES / "scenarionet").glob("*.tfrecord"))]
-    if len(paths) < 5 or not all(p.exists() for p in paths):
-        pytest.skip(f"the real WOMD samples are not at {SAMPLES} (see its README.md)")
-    worlds, samples = [], []
-    for p in paths:
-        for rec in iter_scenarios(str(p)):
-            for row in curate_scenario(rec.scenario, CurationConfig(ego="tracks_to_predict")):
-                if row["kept"]:
-                    ego = row["ego_track_index"]
-                    worlds.append(World.build(rec.scenario, ego, FeatureConfig()))
-                    samples.append(extract_sample(rec.scenario, ego, FeatureConfig()))
-    assert len(worlds) == 22
-    return worlds, {k: np.stack([s[k] for s in samples]) for k in samples[0]}
+    egos = kept_egos(real_paths(), "tracks_to_predict")
+    assert len(egos) == 22
+    return ([World.build(sc, e, FeatureConfig()) for sc, e in egos],
+            stack([extract_sample(sc, e, FeatureConfig()) for sc, e in egos]))
 
 
 def test_the_expert_drives_the_real_scenes_as_logged(real):
