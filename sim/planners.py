@@ -77,8 +77,10 @@ def diffusion(planner: Planner, goal: str, features: FeatureConfig, k: int,
     rank = selection_costs(ranking)
 
     def plan(samples: Mapping[str, np.ndarray], replan: int) -> np.ndarray:
-        batch = scene_batch(samples, slice(None), goal, num_map_polylines, planner.device)
-        scene = scene_batch(samples, slice(None), goal, 0, planner.device)
+        scene = scene_batch(samples, slice(None), goal, 0, planner.device)  # the costs' map
+        p = num_map_polylines or scene["map"].shape[1]                      # the model's
+        batch = {**scene, "map": scene["map"][:, :p].contiguous(),
+                 "map_valid": scene["map_valid"][:, :p].contiguous()}
         terms, schedule = ((guidance.terms(scene, goal_idx), guidance.schedule)
                            if guidance is not None else ([], None))
         plans = planner.sample(batch, k=k, num_steps=num_steps, seed=seed + replan,

@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from features.config import FUTURE_STEPS, FeatureConfig
+from features.config import FUTURE_STEPS, STEP_S, FeatureConfig
 from features.extract import Scene, agent_tracks, extract_sample, prepare_scene
 from womd_curation.scenario import Scenario
 
@@ -127,7 +127,7 @@ class World:
         start_xy = self.frame.from_parent(np.stack([arrays["x"][self.agents, c],
                                                     arrays["y"][self.agents, c]], -1))
         path = np.concatenate([start_xy[:, None], xy], axis=1)
-        return np.where(valid, np.linalg.norm(np.diff(path, axis=1), axis=-1) / 0.1, 0.0)
+        return np.where(valid, np.linalg.norm(np.diff(path, axis=1), axis=-1) / STEP_S, 0.0)
 
     def _write(self, arrays: dict, tracks: np.ndarray, rows: slice, xy: np.ndarray,
                heading: np.ndarray, speed: np.ndarray, valid: np.ndarray) -> None:

@@ -122,8 +122,7 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
         raise StageError("evaluate needs ground-truth futures; WOMD's testing split has none: "
                          "use evaluate.split = \"validation\" (or \"heldout\")")
     latents = ctx.upstream_manifest(latents_stage.STAGE)
-    features = ctx.store.resolve(f"{samples.FEATURES_STAGE}@"
-                                 f"{latents.inputs[samples.FEATURES_STAGE]}")
+    features = samples.features_of(ctx.store, latents)
     plan = experiments(config)
     chosen = selection.resolve(ctx.store, chosen_ref, features, "evaluate.selection")
     models = _models(ctx, config, latents, features, plan, refs)

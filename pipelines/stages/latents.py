@@ -33,8 +33,7 @@ def _block_key(split_index: int, start: int) -> str:
 
 def run(ctx: RunContext) -> tuple[Manifest, bool]:
     pca_manifest = ctx.upstream_manifest(pca.STAGE)
-    features = ctx.store.resolve(f"{samples.FEATURES_STAGE}@"
-                                 f"{pca_manifest.inputs[samples.FEATURES_STAGE]}")
+    features = samples.features_of(ctx.store, pca_manifest)
     config = ctx.section(STAGE)
     inputs = {pca.STAGE: pca_manifest.fingerprint, samples.FEATURES_STAGE: features.fingerprint}
 

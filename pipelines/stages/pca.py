@@ -24,8 +24,7 @@ ANALYSIS_FILE = "analysis.parquet"
 
 def run(ctx: RunContext) -> tuple[Manifest, bool]:
     stats_manifest = ctx.upstream_manifest(stats.STAGE)
-    features = ctx.store.resolve(f"{samples.FEATURES_STAGE}@"
-                                 f"{stats_manifest.inputs[samples.FEATURES_STAGE]}")
+    features = samples.features_of(ctx.store, stats_manifest)
     config = ctx.section(STAGE)
     inputs = {stats.STAGE: stats_manifest.fingerprint,
               samples.FEATURES_STAGE: features.fingerprint}

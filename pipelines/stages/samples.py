@@ -14,6 +14,11 @@ from pipelines.stages.features import STAGE as FEATURES_STAGE
 from pipelines.stages.features import STORE
 
 
+def features_of(store: ArtifactStore, manifest: Manifest) -> Manifest:
+    """The features artifact a downstream artifact (stats, pca, latents) was built from."""
+    return store.resolve(f"{FEATURES_STAGE}@{manifest.inputs[FEATURES_STAGE]}")
+
+
 def store_path(store: ArtifactStore, features: Manifest) -> Path:
     return store.path(FEATURES_STAGE, features.fingerprint) / STORE
 

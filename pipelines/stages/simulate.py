@@ -105,8 +105,7 @@ def setup(ctx: RunContext) -> Setup:
         raise StageError("simulate scores against the log; WOMD's testing split has no "
                          "future: use simulate.split = \"validation\" (or \"heldout\")")
     latents = ctx.upstream_manifest(latents_stage.STAGE)
-    features = ctx.store.resolve(f"{samples.FEATURES_STAGE}@"
-                                 f"{latents.inputs[samples.FEATURES_STAGE]}")
+    features = samples.features_of(ctx.store, latents)
     plan = sim_runs(config)
     models = _models(ctx, config, latents, features, all_runs(plan), refs)
     ev = ctx.section(evaluate.STAGE)

@@ -115,7 +115,7 @@ def upstream(ctx: RunContext) -> tuple[Manifest, Manifest, Manifest]:
         lat = built[-1]
     else:
         lat = ctx.upstream_manifest(latents_stage.STAGE)
-    features = store.resolve(f"{samples.FEATURES_STAGE}@{lat.inputs[samples.FEATURES_STAGE]}")
+    features = samples.features_of(store, lat)
     pca = store.resolve(f"{pca_stage.STAGE}@{lat.inputs[pca_stage.STAGE]}")
     if pca_stage.STAGE in ctx.upstream:
         chosen = ctx.upstream_manifest(pca_stage.STAGE)

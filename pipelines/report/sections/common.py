@@ -66,6 +66,19 @@ def artifact_images(ctx: Context, m: Manifest, skip: tuple[str, ...] = ()) -> st
     return f'<div class="figs">{"".join(out)}</div>' if out else ""
 
 
+def split_banner(m: Manifest, verb: str) -> str:
+    """Which split an evaluate or simulate artifact `verb` (e.g. "Scored") on, and whether
+    it is the held-out one, where no setting was chosen."""
+    from womd_curation.sources import HELDOUT_SPLIT
+
+    split = m.counts.get("split", m.config.get("split", "?"))
+    if split == HELDOUT_SPLIT:
+        return (f'<p class="heldout">{verb} on the <b>{escape(split)}</b> split: held out, no '
+                "setting was chosen on it.</p>")
+    return (f'<p class="warn">{verb} on the <b>{escape(split)}</b> split (not the held-out '
+            "split: settings may have been chosen on it).</p>")
+
+
 def section(stage: str, title: str, body: str) -> str:
     return f'<section id="sec-{escape(stage)}"><h2>{escape(title)}</h2>{body}</section>'
 

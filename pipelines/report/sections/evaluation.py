@@ -13,7 +13,8 @@ from pipelines.artifacts import Manifest
 from pipelines.evaluation.tables import guidance_headline
 from pipelines.report.html import code, details, escape, link, para, table
 from pipelines.report.sections.common import (INLINE_TABLE_ROWS, MANEUVERS, Context,
-                                              artifact_images, meta, section, snippet)
+                                              artifact_images, meta, section, snippet,
+                                              split_banner)
 
 
 IDENTITY = ("method", "goal", "sampler", "num_steps", "guidance", "guidance_costs", "k", "n")
@@ -103,14 +104,8 @@ def _parquet_tables(ctx: Context, m: Manifest, skip: tuple[str, ...] = ()) -> st
 
 
 def evaluation(ctx: Context, m: Manifest) -> str:
-    from womd_curation.sources import HELDOUT_SPLIT
-
     root = ctx.path(m)
-    split = m.counts.get("split", m.config.get("split", "?"))
-    banner = (f'<p class="heldout">Scored on the <b>{escape(split)}</b> split: held out, no '
-              "setting was chosen on it.</p>" if split == HELDOUT_SPLIT else
-              f'<p class="warn">Scored on the <b>{escape(split)}</b> split (not the held-out '
-              "split: settings may have been chosen on it).</p>")
+    banner = split_banner(m, "Scored")
     parts = [meta(ctx, m), banner]
     if (root / "summary.json").is_file():
         summary = json.loads((root / "summary.json").read_text())

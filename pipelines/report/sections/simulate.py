@@ -10,7 +10,7 @@ import re
 from pipelines.artifacts import Manifest
 from pipelines.report import figures
 from pipelines.report.html import code, details, escape, image, link, para, table
-from pipelines.report.sections.common import Context, meta, section, snippet
+from pipelines.report.sections.common import Context, meta, section, snippet, split_banner
 
 FIGURES = {
     "rollouts.png": "closed-loop rollouts over the map (scene frame): logged ego dashed, each "
@@ -71,14 +71,8 @@ def _images(ctx: Context, m: Manifest) -> str:
 
 
 def closed_loop(ctx: Context, m: Manifest) -> str:
-    from womd_curation.sources import HELDOUT_SPLIT
-
     root = ctx.path(m)
-    split = m.counts.get("split", m.config.get("split", "?"))
-    banner = (f'<p class="heldout">Simulated on the <b>{escape(split)}</b> split: held out, '
-              "no setting was chosen on it.</p>" if split == HELDOUT_SPLIT else
-              f'<p class="warn">Simulated on the <b>{escape(split)}</b> split (not the '
-              "held-out split).</p>")
+    banner = split_banner(m, "Simulated")
     parts = [meta(ctx, m), banner,
              para("Each scored sample's scenario is driven from its current step (1.1 s) to "
                   "8 s later: the planner replans from the simulated state, a tracker and a "
