@@ -220,7 +220,8 @@ class CollisionCost:
 
     def __call__(self, plans: Tensor) -> Tensor:
         """The cost (B, K). Which (plan, step, agent) penetrate at all is found without
-        gradient; only those are recomputed with it (the others add 0 and a 0 gradient)."""
+        gradient (a bounding-circle screen, then the discs); only those are recomputed with
+        it (the others add 0 and a 0 gradient)."""
         b, k = plans.shape[:2]
         if self.valid.shape[1] == 0:
             return plans.new_zeros((b, k))
@@ -232,11 +233,16 @@ class CollisionCost:
             pos = self.pos.gather(2, idx[:, None, :, None].expand(-1, self.pos.shape[1], -1, 2))
             cos_sin, half = self.cos_sin[rows, idx], self.half[rows, idx]  # (B, M, 2)
             valid = self.valid[rows, idx]                                 # (B, M)
-            pen = self._penetration(plans[:, :, :, None], direction[:, :, :, None],
-                                    pos[:, None], cos_sin[:, None, None],
-                                    half[:, None, None])                  # (B, K, T', M, D)
-            hit = ((pen > 0).any(dim=-1) & valid[:, None, None]).nonzero(as_tuple=True)
-        bi, ki, ti, mi = hit
+            # a disc can only reach a box whose circumcircle comes within its reach
+            reach = (self.offsets.abs().max() + self.radius + self.margin
+                     + half.norm(dim=-1) + 1e-3)                          # (B, M)
+            gap = (plans[:, :, :, None] - pos[:, None]).square().sum(-1)  # (B, K, T', M)
+            near = (gap < reach[:, None, None].square()) & valid[:, None, None]
+            bi, ki, ti, mi = near.nonzero(as_tuple=True)
+            pen = self._penetration(plans[bi, ki, ti], direction[bi, ki, ti], pos[bi, ti, mi],
+                                    cos_sin[bi, mi], half[bi, mi])        # (N, D)
+            hit = (pen > 0).any(dim=-1)
+            bi, ki, ti, mi = bi[hit], ki[hit], ti[hit], mi[hit]
         pen = self._penetration(plans[bi, ki, ti], direction[bi, ki, ti], pos[bi, ti, mi],
                                 cos_sin[bi, mi], half[bi, mi])            # (H, D)
         per_hit = pen.square().sum(dim=-1) * (DT * self.stride)

@@ -144,19 +144,35 @@ class EdgeOffroadCost:
                  stride: int = 4) -> None:
         m = scene["map"]                                                  # (B, P, Q, 17)
         edge = scene["map_valid"] & (m[..., 0, _MAP_IS_EDGE] > 0.5)       # (B, P)
-        self.lines = m[..., _MAP_XY]
+        has_edge = edge.any(dim=1)                                        # (B,)
+        # each scene is judged by one rule: only its own rule's geometry is computed
+        self.edged = has_edge.nonzero()[:, 0]
+        self.laned = (~has_edge).nonzero()[:, 0]
+        sub = {key: value[self.edged] for key, value in scene.items()}
+        self.lines = sub["map"][..., _MAP_XY]
+        edge = edge[self.edged]
         self.valid = edge[..., None].expand(-1, -1, m.shape[2])
         self.before, self.after = chained_ends(self.lines, edge)
-        self.has_edge = edge.any(dim=1)                                   # (B,)
-        self.lanes = None if bool(self.has_edge.all()) else OffroadCost(scene, half_lane_width_m)
-        self.extent = map_extent(scene)
+        self.lanes = (OffroadCost({key: value[self.laned] for key, value in scene.items()},
+                                  half_lane_width_m) if len(self.laned) else None)
+        self.extent = map_extent(sub)
         self.size = torch.tensor([length_m, width_m], dtype=m.dtype, device=m.device)
         self.margin, self.stride = margin_m, stride
 
     def __call__(self, plans: Tensor) -> Tensor:
+        if self.lanes is None:
+            return self._edges(plans)
+        if not len(self.edged):
+            return self.lanes(plans)
+        cost = plans.new_zeros(plans.shape[:2])
+        cost = cost.index_put((self.edged,), self._edges(plans[self.edged]))
+        return cost.index_put((self.laned,), self.lanes(plans[self.laned]))
+
+    def _edges(self, plans: Tensor) -> Tensor:
+        """The road-edge cost (E, K) of the scenes with road edges, plans (E, K, T, 2)."""
         direction = step_direction(plans)[:, :, self.stride - 1::self.stride]
-        points = plans[:, :, self.stride - 1::self.stride]               # (B, K, T', 2)
-        corners = box_corners(points, direction, self.size)              # (B, K, T', 4, 2)
+        points = plans[:, :, self.stride - 1::self.stride]               # (E, K, T', 2)
+        corners = box_corners(points, direction, self.size)              # (E, K, T', 4, 2)
         sd = edge_signed_distance(corners.flatten(1, 3), self.lines, self.valid, self.before,
                                   self.after, eps=_SEG_EPS).view(corners.shape[:-1])
         with torch.no_grad():
@@ -164,10 +180,6 @@ class EdgeOffroadCost:
             grow = 0.5 * float(self.size.norm())                          # half the diagonal
             reach = corners.norm(dim=-1) + sd.abs()
             covered = (_inside(points, lo - grow, hi + grow, radius + grow)[..., None]
-                       & (reach < radius[:, None, None, None])
-                       & self.has_edge[:, None, None, None])             # NaN: False
+                       & (reach < radius[:, None, None, None]))          # NaN: False
         excess = torch.where(covered, (sd + self.margin).clamp(min=0), 0.0)
-        cost = excess.square().sum(dim=(-1, -2)) * (DT * self.stride)
-        if self.lanes is not None:
-            cost = torch.where(self.has_edge[:, None], cost, self.lanes(plans))
-        return cost
+        return excess.square().sum(dim=(-1, -2)) * (DT * self.stride)

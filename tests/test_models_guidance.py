@@ -25,6 +25,7 @@ from models.evaluation import diffusion_predict
 from models.guidance import (DT, CollisionCost, ComfortCost, EdgeOffroadCost, GuidanceConfig,
                              GuidanceSchedule, OffroadCost, RouteCost, goal_steps, kinematics,
                              total_cost)
+from models.geometry import box_signed_distance, step_direction
 from models.guidance_offroad import chained_ends
 from models.inputs import input_statistics, scene_batch
 from models.networks import LatentDiffusion
@@ -129,6 +130,36 @@ def test_collision_moves_agents_at_constant_velocity():
     assert float(moving(ego)) > 0 and 40 <= int(steps.min()) and int(steps.max()) <= 79
 
 
+def test_collision_screen_equals_every_disc_against_every_agent():
+    """The bounding-circle screen skips only pairs that cannot touch: with every agent kept
+    (max_agents = A), the cost and its gradient equal the sum over all steps, agents and
+    discs of relu(r + margin - signed distance)^2 dt."""
+    rng = np.random.default_rng(3)
+    agents = [(float(rng.uniform(0, 60)), float(rng.uniform(-6, 6)), float(rng.uniform(-5, 5)),
+               0.0, float(rng.uniform(-1, 1)), 4.5, 1.8) for _ in range(6)]
+    scene = _scene(agents)
+    cost = CollisionCost(scene, 4.8, 2.0, margin_m=0.3, max_agents=6, stride=1)
+    plans = torch.stack([_straight(v, y)[0, 0] for v, y in
+                         [(4.0, 0.0), (6.0, 1.0), (8.0, -2.0), (2.0, 3.0)]])[None]
+    plans = (plans + torch.as_tensor(rng.normal(0, 0.3, plans.shape))).requires_grad_(True)
+
+    def brute(p: torch.Tensor) -> torch.Tensor:
+        direction = step_direction(p)
+        a = scene["agents"][0]
+        pos = a[:, None, :2] + a[:, None, 2:4] * T[:, None]            # (A, 80, 2)
+        discs = p[..., None, :] + cost.offsets[:, None] * direction[..., None, :]
+        sd = box_signed_distance(discs[..., None, :, :], pos.transpose(0, 1)[:, :, None],
+                                 a[:, None, 4:6], a[:, None, 6:8] / 2)  # (1, K, 80, A, D)
+        return (cost.radius + 0.3 - sd).clamp(min=0).square().sum(dim=(-1, -2, -3)) * DT
+
+    value = cost(plans)
+    assert float(value.detach().sum()) > 0 and int((value > 0).sum()) >= 2
+    torch.testing.assert_close(value, brute(plans), rtol=1e-12, atol=0)
+    torch.testing.assert_close(torch.autograd.grad(value.sum(), plans)[0],
+                               torch.autograd.grad(brute(plans).sum(), plans)[0],
+                               rtol=1e-12, atol=1e-15)
+
+
 def test_offroad_value_and_gradient_off_the_lane():
     """A lane along y = 0 and a bike lane along y = 3: a plan at y = 3 is 1.25 m beyond half
     a lane width (1.75 m); at y = 1 it is on the road."""
@@ -189,6 +220,34 @@ def test_edge_offroad_without_edges_is_the_lane_rule_and_pieces_are_chained():
     assert bv[0].tolist() == [False, True, False] and av[0].tolist() == [True, False, False]
     torch.testing.assert_close(after[0, 0], lines[0, 1, 1])
     torch.testing.assert_close(before[0, 1], lines[0, 0, -2])
+
+
+def test_a_batch_mixing_maps_with_and_without_edges_costs_each_scene_as_alone():
+    """Each scene takes its own rule (edges where its map has them, lanes otherwise), and
+    its cost and gradient do not depend on the other scenes of the batch."""
+    lanes = [((-10.0, 0.0), (100.0, 0.0), 2), ((-10.0, 3.0), (100.0, 3.0), 3)]  # 3: bike
+    alone = [_scene(edges=ROAD), _scene(lanes=lanes), _scene(edges=ROAD[:1])]
+    width = max(s["map"].shape[1] for s in alone)
+    batch = {key: torch.cat([_pad_map(s, width)[key] for s in alone]) for key in alone[0]}
+    plans = torch.stack([_straight(8.0, y)[0, 0] for y in (2.8, 3.0, 4.0)])[:, None]
+    plans = plans.expand(-1, 2, -1, -1).clone().requires_grad_(True)
+    mixed = EdgeOffroadCost(batch)(plans)
+    (grad,) = torch.autograd.grad(mixed.sum(), plans)
+    for i, scene in enumerate(alone):
+        own = plans[i:i + 1].detach().requires_grad_(True)
+        value = EdgeOffroadCost(scene)(own)
+        assert float(value.detach().min()) > 0
+        torch.testing.assert_close(mixed[i:i + 1], value, rtol=0, atol=0)
+        torch.testing.assert_close(grad[i:i + 1], torch.autograd.grad(value.sum(), own)[0],
+                                   rtol=0, atol=0)
+
+
+def _pad_map(scene: dict[str, torch.Tensor], width: int) -> dict[str, torch.Tensor]:
+    """The scene with its map padded by invalid polylines to `width` of them."""
+    extra = width - scene["map"].shape[1]
+    m = torch.cat([scene["map"], scene["map"].new_zeros(1, extra, *scene["map"].shape[2:])], 1)
+    v = torch.cat([scene["map_valid"], scene["map_valid"].new_zeros(1, extra)], 1)
+    return {**scene, "map": m, "map_valid": v}
 
 
 def test_route_value_and_gradient():
