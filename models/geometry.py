@@ -429,10 +429,20 @@ def plan_heading(plans: Tensor, min_motion_m: float = 0.05, history: Tensor | No
     return torch.atan2(hy, hx)
 
 
-def step_direction(plans: Tensor, floor_m: float = 0.05) -> Tensor:
+def step_direction(plans: Tensor, floor_m: float = 0.05, stride: int = 1,
+                   steps: Tensor | None = None) -> Tensor:
     """Unit direction of travel (..., T, 2) of plans (..., T, 2), differentiable: the step
     from the previous waypoint (the first from the origin) plus `floor_m` along the current
-    heading (+x), so a stopped plan keeps the current heading instead of an undefined one."""
-    step = plans - previous_positions(plans)
+    heading (+x), so a stopped plan keeps the current heading instead of an undefined one.
+
+    stride: only at every `stride`-th step ([..., stride - 1::stride, :] of the full
+    result, the same values, computed there alone). steps: the steps plans - previous
+    positions, where the caller has them (stride 1)."""
+    if steps is not None:
+        step = steps
+    elif stride == 1:
+        step = plans - previous_positions(plans)
+    else:
+        step = plans[..., stride - 1::stride, :] - plans[..., stride - 2::stride, :]
     step = step + torch.tensor([floor_m, 0.0], dtype=plans.dtype, device=plans.device)
     return step / step.norm(dim=-1, keepdim=True)

@@ -225,7 +225,7 @@ class CollisionCost:
         b, k = plans.shape[:2]
         if self.valid.shape[1] == 0:
             return plans.new_zeros((b, k))
-        direction = step_direction(plans)[:, :, self.stride - 1::self.stride]
+        direction = step_direction(plans, stride=self.stride)
         plans = plans[:, :, self.stride - 1::self.stride]                 # (B, K, T', 2)
         with torch.no_grad():
             idx = self._nearest(plans)                                    # (B, M)
@@ -296,10 +296,11 @@ def kinematics(plans: Tensor, history: Tensor, history_valid: Tensor
     prev = torch.where(history_valid[:, -2:-1], history[:, -2, _EGO_XY], -v0 * DT)
     start = torch.stack([prev, torch.zeros_like(v0)], dim=1)              # (B, 2, 2)
     path = torch.cat([start[:, None].expand(-1, plans.shape[1], -1, -1), plans], dim=2)
-    vel = path.diff(dim=2) / DT                                           # (B, K, T+1, 2)
+    steps = path.diff(dim=2)                                              # (B, K, T+1, 2)
+    vel = steps / DT
     acc = vel.diff(dim=2) / DT                                            # (B, K, T, 2)
     jerk = acc.diff(dim=2) / DT                                           # (B, K, T-1, 2)
-    u = step_direction(plans)
+    u = step_direction(plans, steps=steps[:, :, 1:])
     lon = (acc * u).sum(-1)
     lat = acc[..., 1] * u[..., 0] - acc[..., 0] * u[..., 1]
     return lon, lat, (jerk.square().sum(-1) + 1e-12).sqrt()

@@ -170,7 +170,7 @@ class EdgeOffroadCost:
 
     def _edges(self, plans: Tensor) -> Tensor:
         """The road-edge cost (E, K) of the scenes with road edges, plans (E, K, T, 2)."""
-        direction = step_direction(plans)[:, :, self.stride - 1::self.stride]
+        direction = step_direction(plans, stride=self.stride)
         points = plans[:, :, self.stride - 1::self.stride]               # (E, K, T', 2)
         corners = box_corners(points, direction, self.size)              # (E, K, T', 4, 2)
         sd = edge_signed_distance(corners.flatten(1, 3), self.lines, self.valid, self.before,
