@@ -117,6 +117,13 @@ def test_directions_of_travel():
     u = step_direction(north)                                      # 0.5 m steps + 0.05 m on x
     torch.testing.assert_close(u[0, 0, 5], torch.tensor([0.05, 0.5], dtype=F64)
                                / math.hypot(0.05, 0.5))
+    wiggly = torch.cumsum(torch.randn(2, 3, T, 2, generator=torch.Generator().manual_seed(0),
+                                      dtype=F64), dim=2)
+    full = step_direction(wiggly)
+    for stride in (2, 4, 8):                                # at the strided steps alone: equal
+        assert torch.equal(step_direction(wiggly, stride=stride), full[:, :, stride - 1::stride])
+    steps = wiggly - torch.cat([torch.zeros_like(wiggly[:, :, :1]), wiggly[:, :, :-1]], dim=2)
+    assert torch.equal(step_direction(wiggly, steps=steps), full)
 
 
 def test_one_set_of_comfort_limits_for_metrics_and_guidance():
