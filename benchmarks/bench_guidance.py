@@ -2,13 +2,17 @@
 
     python benchmarks/bench_guidance.py                 # demo and paper model sizes
     python benchmarks/bench_guidance.py --sizes demo --repeats 3 --scenes 16
+    python benchmarks/bench_guidance.py --features ART/features/<fp>   # a store's scenes
 
 For each model size (the `demo` and `paper` presets' architectures, untrained: the time does
 not depend on the weights) one batch of `--scenes` synthetic scenes (benchmarks/_model_inputs:
-16 agents, 64 map polylines, as the store) is sampled with K = 20, DDIM N = 100, unguided and
+16 agents, 64 map polylines, as the store; lanes only, so the off-road cost takes the lane
+rule; `--features` takes the first scenes of a features artifact's split instead, e.g. one
+built with road edges in its map, whose off-road cost is the road-edge rule) is sampled with
+K = 20, DDIM N = 100, unguided and
 with the default `models.guidance.GuidanceConfig` (its costs and schedule: the ones evaluate
 uses), alternately, `--repeats` times each. Printed: the median ms per scene of each and the
-ratio of the medians (the target: guided <= 3x unguided), plus the median of the per-pair
+ratio of the medians (the target: guided <= 2x unguided), plus the median of the per-pair
 ratios (each guided run divided by the unguided run beside it; robust to a machine whose load
 changes), and the time of one guidance evaluation (decode, costs, gradient) against one
 denoiser step.
@@ -37,9 +41,20 @@ from latent.torch_codec import TorchTrajectoryCodec  # noqa: E402
 from models.config import preset  # noqa: E402
 from features.config import FeatureConfig  # noqa: E402
 from models.guidance import GuidanceConfig, goal_steps  # noqa: E402
-from models.inputs import scene_batch  # noqa: E402
+from features.dataset import load_split  # noqa: E402
+from models.inputs import SCENE_ARRAYS, scene_batch  # noqa: E402
 from models.networks import LatentDiffusion  # noqa: E402
 from models.planner import Planner  # noqa: E402
+
+
+def store_arrays(features: Path, split: str, n: int) -> dict[str, np.ndarray]:
+    """The first n samples of a features artifact's split: the arrays sampling and the
+    guidance costs read, and the futures the codec is fitted on."""
+    names = SCENE_ARRAYS + ("future", "future_valid")
+    arrays = load_split(features / "samples.zarr" / split, names)
+    if len(arrays["future"]) < n:
+        sys.exit(f"{features}: {split} holds {len(arrays['future'])} samples, --scenes {n}")
+    return {name: value[:max(n, 256)] for name, value in arrays.items()}
 
 
 def _time(fn) -> float:
@@ -100,6 +115,10 @@ def main() -> None:
     ap.add_argument("--num-steps", type=int, default=100, help="DDIM steps N")
     ap.add_argument("--repeats", type=int, default=5, help="timed runs of each (median)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--features", type=Path, default=None,
+                    help="a features artifact (ART/features/<fp>) whose scenes to sample "
+                         "(default: synthetic scenes)")
+    ap.add_argument("--split", default="validation", help="its split, with --features")
     ap.add_argument("--active-fraction", type=float, default=None,
                     help="override the schedule's share of guided steps")
     ap.add_argument("--inner-steps", type=int, default=None,
@@ -110,11 +129,13 @@ def main() -> None:
                                    ("inner_steps", args.inner_steps)) if v is not None}
     args.guidance = replace(g, schedule=replace(g.schedule, **overrides))
     torch.set_num_threads(args.threads)
-    arrays = synthetic_arrays(max(args.scenes, 256), seed=0)
+    arrays = (synthetic_arrays(max(args.scenes, 256), seed=0) if args.features is None
+              else store_arrays(args.features, args.split, args.scenes))
     codec = TorchTrajectoryCodec.from_codec(
         fit_codec_arrays(arrays["future"].astype(np.float64), arrays["future_valid"]))
     g = args.guidance
-    print(f"## Guided sampling, {args.scenes} scenes x K = {args.k}, DDIM N = {args.num_steps}, "
+    where = "synthetic scenes" if args.features is None else f"{args.features} {args.split}"
+    print(f"## Guided sampling, {where}, {args.scenes} scenes x K = {args.k}, DDIM N = {args.num_steps}, "
           f"{args.threads} threads, {args.repeats} runs each ({load_average()})\n")
     print(f"guidance: {g}\n")
     print("| model | unguided ms/scene | guided ms/scene | ratio of medians | median pair "

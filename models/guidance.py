@@ -93,7 +93,7 @@ class GuidanceSchedule:
 
     step_size: float = 0.005
     inner_steps: int = 1
-    active_fraction: float = 0.2
+    active_fraction: float = 0.1
     max_step_m: float = 3.0
 
     def __post_init__(self) -> None:

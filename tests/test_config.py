@@ -45,7 +45,7 @@ PAPER = {
                  "guidance_collision": 1.0, "guidance_offroad": 1.0, "guidance_route": 0.25,
                  "guidance_comfort": 0.01, "guidance_half_lane_width_m": 1.5,
                  "guidance_step_size": 0.005, "guidance_inner_steps": 1,
-                 "guidance_active_fraction": 0.2, "guidance_max_step_m": 3.0, "seed": 0,
+                 "guidance_active_fraction": 0.1, "guidance_max_step_m": 3.0, "seed": 0,
                  "batch_scenes": 64, "max_samples": 0, "fanout_scenes": 3, "selection": ""},
     # closed loop (not in the paper): every planner, both agent modes, replanning each 1 s
     "simulate": {"split": "validation", "max_samples": 0,
