@@ -51,19 +51,10 @@ def _wrap(a: np.ndarray) -> np.ndarray:
 
 _TYPE_CODE = MAP_CHANNELS.index("type_code") - 4  # in MapPolylines.attributes
 LANE_BIKE = 3  # LaneCenter.Type BIKE_LANE: not drivable
+EVAL_KINDS = ("lane", "road_edge")  # the kinds of Scene.eval_polylines
 RADIUS_MARGIN_M = 0.5
 """eval_map_radius is the first piece left out's distance (to its resampled chords) minus
 this: resampling moves a piece's nearest point by less than that."""
-
-
-def _subset(p: MapPolylines, keep: np.ndarray) -> MapPolylines:
-    """The features of `p` where `keep` (F,) is true."""
-    idx = np.flatnonzero(keep)
-    starts, ends = p.offsets[idx], p.offsets[idx + 1]
-    offsets = np.concatenate([[0], np.cumsum(ends - starts)]).astype(np.int64)
-    src = np.repeat(starts - offsets[:-1], ends - starts) + np.arange(offsets[-1])
-    return MapPolylines(p.features[idx], p.kind[idx], offsets, p.px[src], p.py[src],
-                        p.attributes[idx], p.pz[src])
 
 
 def _chord_distance(points: np.ndarray, origin: np.ndarray) -> float:
@@ -116,13 +107,22 @@ class Scene:
 
     @cached_property
     def eval_polylines(self) -> tuple[MapPolylines, MapPolylines]:
-        """(drivable lanes: lane centres that are not bike lanes, road edges) for scoring."""
+        """(drivable lanes: lane centres that are not bike lanes, road edges) for scoring.
+
+        Taken from the MapPolylines that ``polylines`` comes from where it was built for
+        that kind (see MapPolylines.subset), so that the queries share its flattening
+        (``prepare_scene(..., eval_arrays=True)`` builds one for both); built otherwise."""
         sc = self.scenario
-        both = MapPolylines.build(sc.map_features, sc.signals, sc.current_time_index,
-                                  ("lane", "road_edge"))
-        lane = both.kind == KIND_BY_NAME["lane"]
-        return (_subset(both, lane & (both.attributes[:, _TYPE_CODE] != LANE_BIKE)),
-                _subset(both, both.kind == KIND_BY_NAME["road_edge"]))
+        p = self.polylines
+        root = p.parent[0] if p.parent is not None else p
+        missing = tuple(k for k in EVAL_KINDS if k not in root.kinds)
+        built = (MapPolylines.build(sc.map_features, sc.signals, sc.current_time_index, missing)
+                 if missing else None)
+        lanes_from, edges_from = (root if k in root.kinds else built for k in EVAL_KINDS)
+        lane = ((lanes_from.kind == KIND_BY_NAME["lane"])
+                & (lanes_from.attributes[:, _TYPE_CODE] != LANE_BIKE))
+        return (lanes_from.subset(lane),
+                edges_from.subset(edges_from.kind == KIND_BY_NAME["road_edge"]))
 
     @cached_property
     def lanes(self) -> LaneSegments | None:
@@ -130,10 +130,21 @@ class Scene:
                 if self.config.parked_rule == "causal" else None)
 
 
-def prepare_scene(scenario: Scenario, config: FeatureConfig) -> Scene:
-    """Per-scenario work shared by all its egos (map flattening; lane segments on demand)."""
+def prepare_scene(scenario: Scenario, config: FeatureConfig, eval_arrays: bool = False
+                  ) -> Scene:
+    """Per-scenario work shared by all its egos (map flattening; lane segments on demand).
+
+    `eval_arrays`: the samples will have their evaluation-only arrays, so the map is built
+    once for the model's kinds and the scoring's (``polylines`` is then the model's kinds
+    of it: the same values).
+    """
+    kinds = config.map_feature_types
+    extra = tuple(k for k in EVAL_KINDS if k not in kinds) if eval_arrays else ()
     polylines = MapPolylines.build(scenario.map_features, scenario.signals,
-                                   scenario.current_time_index, config.map_feature_types)
+                                   scenario.current_time_index, kinds + extra)
+    if extra:
+        polylines = polylines.subset(
+            np.isin(polylines.kind, np.asarray([KIND_BY_NAME[k] for k in kinds], np.int8)))
     return Scene(scenario, config, polylines)
 
 
@@ -238,7 +249,7 @@ def extract_sample(scenario: Scenario, ego_track_index: int, config: FeatureConf
             the current step (the frame is undefined); curation rejects such egos.
     """
     if scene is None:
-        scene = prepare_scene(scenario, config)
+        scene = prepare_scene(scenario, config, eval_arrays)
     elif scene.scenario is not scenario or scene.config != config:
         raise ValueError("extract_sample: scene was prepared for another scenario or config")
     t = scenario.tracks

@@ -33,14 +33,14 @@ Rules:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from features.flatten import EPS, Flat, FlatBase, flatten, flatten_from
 from features.schema import MAP_CHANNELS, MAP_KIND_CHANNELS
 from womd_curation.curation import MAX_ABS_COORDINATE
-from womd_curation.scenario import (POLYGON_KINDS, FeatureKind, MapFeatures, SignalState,
-                                    TrafficSignals)
+from womd_curation.scenario import FeatureKind, MapFeatures, SignalState, TrafficSignals
 
 KIND_BY_NAME = {
     "lane": FeatureKind.LANE, "road_line": FeatureKind.ROAD_LINE,
@@ -63,7 +63,6 @@ for _col, _group in enumerate((SIGNAL_STOP, SIGNAL_CAUTION, SIGNAL_GO)):
     _SIGNAL_GROUPS[list(_group), _col] = 1.0
 
 NUM_ATTRIBUTES = len(MAP_CHANNELS) - 4  # the channels after x, y, dir_cos, dir_sin
-_EPS = 1e-9
 CLOSED_TOL_M = 0.01
 """A polyline whose first and last vertex are this close (x, y) is closed (a cycle)."""
 
@@ -100,65 +99,6 @@ def feature_attributes(mf: MapFeatures, signal_lanes: np.ndarray,
     return out
 
 
-@dataclass(frozen=True, eq=False)
-class _Flat:
-    """Some features flattened, vertices feature after feature (polygons closed).
-
-    x, y, z, src: (Q,) world coordinates and index into the map's points; feature_of: (Q,)
-    position in the flattened feature list; first, last: (F,) first / last vertex of each;
-    arc: (Q,) cumulative arc length, flat across features and constant across their
-    boundaries (vertex q sits at arc[q]); ux, uy: (Q - 1,) unit direction of the segment
-    q -> q + 1 (filled for degenerate segments, see the module docstring).
-    """
-
-    x: np.ndarray
-    y: np.ndarray
-    z: np.ndarray
-    src: np.ndarray
-    feature_of: np.ndarray
-    first: np.ndarray
-    last: np.ndarray
-    arc: np.ndarray
-    ux: np.ndarray
-    uy: np.ndarray
-
-
-def _flatten(kind: np.ndarray, offsets: np.ndarray, px: np.ndarray, py: np.ndarray,
-             pz: np.ndarray, features: np.ndarray) -> _Flat:
-    """Flatten `features` (indices into kind / offsets; points px, py, pz)."""
-    n = np.diff(offsets)[features]
-    closed = np.isin(kind[features], np.asarray(POLYGON_KINDS, np.int8)) & (n >= 3)
-    n_eff = n + closed
-    first = np.concatenate([[0], np.cumsum(n_eff)[:-1]]).astype(np.int64)
-    last = first + n_eff - 1
-    feature_of = np.repeat(np.arange(features.size), n_eff)
-    local = np.arange(feature_of.size) - first[feature_of]
-    if closed.any():
-        local = local % n[feature_of]
-    src = offsets[features][feature_of] + local
-    x, y = px[src], py[src]
-
-    dx, dy = np.diff(x), np.diff(y)
-    seg_len = np.hypot(dx, dy)
-    within = feature_of[1:] == feature_of[:-1]
-    seg_len[~within] = 0.0
-    arc = np.concatenate([[0.0], np.cumsum(seg_len)])
-    good = seg_len > _EPS  # (False across boundaries)
-    inv = 1.0 / np.where(good, seg_len, 1.0)
-    ux, uy = dx * inv, dy * inv
-    if not good[within].all():  # duplicated points or zero-length features: fill
-        pos = np.arange(seg_len.size)
-        fwd = np.maximum.accumulate(np.where(good, pos, -1))
-        bwd = np.minimum.accumulate(np.where(good, pos, pos.size)[::-1])[::-1]
-        seg_feat = feature_of[:-1]
-        use_fwd = (fwd >= 0) & (fwd >= first[seg_feat])
-        use_bwd = ~use_fwd & (bwd < last[seg_feat])
-        take = np.where(use_fwd, fwd, np.where(use_bwd, bwd, 0))
-        ok = use_fwd | use_bwd
-        ux, uy = np.where(ok, ux[take], 0.0), np.where(ok, uy[take], 0.0)
-    return _Flat(x, y, pz[src], src, feature_of, first, last, arc, ux, uy)
-
-
 def _gather(point_offsets: np.ndarray, npts: np.ndarray, features: np.ndarray) -> np.ndarray:
     """Indices into the map's points of the points of `features`, feature after feature."""
     n = npts[features]
@@ -168,38 +108,83 @@ def _gather(point_offsets: np.ndarray, npts: np.ndarray, features: np.ndarray) -
 
 
 @dataclass(frozen=True, eq=False)
-class _Pieces:
-    """The candidate pieces of one nearest-pieces query (see MapPolylines.nearest_pieces).
+class _Layout:
+    """The candidate pieces of some features (see MapPolylines.nearest_pieces), all that a
+    query computes before it ranks them by distance.
 
     fl: the flattened features; sel: (F',) their indices in the MapPolylines; feat, j: (n,)
     each piece's position in `fl` and its index along its feature; count, length: (F',)
-    pieces per feature and their arc length; order: the selected pieces, nearest first;
-    qx, qy, seg: (n, K) resampled points and the flat segment each lies on.
+    pieces per feature and their arc length; qx, qy, qz, seg: (n, K) resampled points and
+    the flat segment each lies on; vstart, hit: the flat vertices in runs by the piece they fall
+    in (first vertex of each run, its piece; sorted, unique).
     """
 
-    fl: _Flat
+    fl: Flat
     sel: np.ndarray
     feat: np.ndarray
     j: np.ndarray
     count: np.ndarray
     length: np.ndarray
-    order: np.ndarray
     qx: np.ndarray
     qy: np.ndarray
+    qz: np.ndarray
     seg: np.ndarray
+    vstart: np.ndarray
+    hit: np.ndarray
+
+    def directions(self) -> tuple[np.ndarray, np.ndarray]:
+        """(n, K) unit tangents (x, y) of the resampled points (kept after the first call)."""
+        if "_dirs" not in self.__dict__:
+            fl = self.fl
+            if fl.ux.size:
+                sidx = np.minimum(self.seg, fl.ux.size - 1)
+                has_len = (fl.last > fl.first)[self.feat][:, None]
+                dirs = (np.where(has_len, fl.ux[sidx], 0.0), np.where(has_len, fl.uy[sidx], 0.0))
+            else:
+                dirs = (np.zeros_like(self.qx), np.zeros_like(self.qy))
+            self.__dict__["_dirs"] = dirs
+        return self.__dict__["_dirs"]
+
+    def pieces_3d(self, o: np.ndarray | None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(points (n, K, 3), ends (n, 2, 3), ends valid (n, 2)) of the pieces `o` (in that
+        order; None: all of them, kept after the first call), see nearest_pieces_3d."""
+        if o is None:
+            if "_3d" not in self.__dict__:
+                self.__dict__["_3d"] = self._pieces_3d(np.arange(self.feat.size))
+            return self.__dict__["_3d"]
+        return self._pieces_3d(o)
+
+    def _pieces_3d(self, o: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        fl = self.fl
+        k = self.qx.shape[1]
+        feat, j = self.feat[o], self.j[o]
+        first, last = fl.first[feat], fl.last[feat]
+        start = fl.arc[first]
+        total = fl.arc[last] - start
+        step = self.length[feat] / (k - 1)
+        closed = (np.hypot(fl.x[last] - fl.x[first], fl.y[last] - fl.y[first]) <= CLOSED_TOL_M) \
+            & (last > first)
+        qx, qy, qz = self.qx[o], self.qy[o], self.qz[o]
+        before = np.where(j > 0, j * self.length[feat] - step, total - step)
+        after = np.where(j < self.count[feat] - 1, (j + 1) * self.length[feat] + step, step)
+        ex, ey, ez, _ = _at(fl, feat, start[:, None] + np.stack([before, after], -1))
+        valid = np.stack([(j > 0) | closed, (j < self.count[feat] - 1) | closed], -1) \
+            & (step > EPS)[:, None]
+        ends = np.where(valid[..., None], np.stack([ex, ey, ez], -1), 0.0)
+        return np.stack([qx, qy, qz], -1), ends, valid
 
 
-def _at(fl: _Flat, feat: np.ndarray, g: np.ndarray
+def _at(fl: Flat, feat: np.ndarray, g: np.ndarray
         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(x, y, z, segment) of the points at flat arc positions g (n, m) on features feat (n,)."""
-    f_first, f_last = fl.first[feat][:, None], fl.last[feat][:, None]
-    seg = np.searchsorted(fl.arc, g, side="right") - 1
-    seg = np.clip(seg, f_first, np.maximum(f_first, f_last - 1))
-    nxt = np.minimum(seg + 1, f_last)
-    span = fl.arc[nxt] - fl.arc[seg]
-    frac = np.clip((g - fl.arc[seg]) / np.where(span > _EPS, span, np.inf), 0.0, 1.0)
-    return (fl.x[seg] + frac * (fl.x[nxt] - fl.x[seg]), fl.y[seg] + frac * (fl.y[nxt] - fl.y[seg]),
-            fl.z[seg] + frac * (fl.z[nxt] - fl.z[seg]), seg)
+    """(x, y, z, segment) of the points at flat arc positions g (n, m) on features feat (n,):
+    the segment holding g (np.searchsorted(arc, g, "right") - 1, kept inside the feature)
+    and the point interpolated on it (the fraction along it clipped to [0, 1])."""
+    from features import _pieces_jit
+
+    return _pieces_jit.at(fl.arc, fl.x, fl.y, fl.z, fl.first, fl.last,
+                          np.ascontiguousarray(feat, np.int64),
+                          np.ascontiguousarray(g, np.float64))
 
 
 @dataclass(frozen=True, eq=False)
@@ -215,6 +200,10 @@ class MapPolylines:
         attributes: (F, NUM_ATTRIBUTES) float32 per-feature channels (MAP_CHANNELS[4:]),
             with the signal states of the current step.
         pz: (Q,) float64 point heights (a non-finite z reads 0).
+        parent: (a MapPolylines, (F,) indices of these features in it) when these are some
+            of its features with the same points (:meth:`subset`): queries then reuse its
+            flattening (same values); None for a built one.
+        kinds: the kinds it was built for (names of KIND_BY_NAME; () for a subset).
     """
 
     features: np.ndarray
@@ -224,6 +213,8 @@ class MapPolylines:
     py: np.ndarray
     attributes: np.ndarray
     pz: np.ndarray
+    parent: tuple[MapPolylines, np.ndarray] | None = field(default=None, repr=False)
+    kinds: tuple[str, ...] = ()
 
     @classmethod
     def build(cls, mf: MapFeatures, signals: TrafficSignals, current_step: int,
@@ -250,54 +241,100 @@ class MapPolylines:
         offsets = np.concatenate([[0], np.cumsum(npts[features])]).astype(np.int64)
         lanes, states = signal_states_at(signals, current_step)
         attributes = feature_attributes(mf, lanes, states)[features]
-        return cls(features, mf.kind[features], offsets, px, py, attributes, pz)
+        return cls(features, mf.kind[features], offsets, px, py, attributes, pz,
+                   kinds=tuple(kinds))
 
     @property
     def num_features(self) -> int:
         return int(self.features.size)
 
-    def _pieces(self, origin: np.ndarray, num: int, k: int, max_length_m: float) -> _Pieces:
-        """The `num` (or fewer) pieces nearest to origin (2,); num >= 1, some feature."""
-        ox, oy = float(origin[0]), float(origin[1])
-        ex, ey = self.px - ox, self.py - oy
-        d2_point = ex * ex + ey * ey  # squared distances rank like distances
-        d2_feature = np.minimum.reduceat(d2_point, self.offsets[:-1])  # features have points
-        sel = np.arange(self.num_features)
+    def subset(self, keep: np.ndarray) -> MapPolylines:
+        """The features where `keep` (F,) is true (same points, attributes), linked to
+        their root MapPolylines (`parent`) so that they share its flattening. The features
+        of some kinds are those that :meth:`build` gives for these kinds: whether a
+        feature is selectable depends on its own points only."""
+        idx = np.flatnonzero(keep)
+        starts, ends = self.offsets[idx], self.offsets[idx + 1]
+        offsets = np.concatenate([[0], np.cumsum(ends - starts)]).astype(np.int64)
+        src = np.repeat(starts - offsets[:-1], ends - starts) + np.arange(offsets[-1])
+        root, ridx = self.parent if self.parent is not None else (self, None)
+        return MapPolylines(self.features[idx], self.kind[idx], offsets, self.px[src],
+                            self.py[src], self.attributes[idx], self.pz[src],
+                            (root, idx if ridx is None else ridx[idx]))
+
+    def _base(self) -> FlatBase:
+        """The flattening of all features (of the root, for a subset), built on first use."""
+        if self.parent is not None:
+            return self.parent[0]._base()
+        if "_base_flat" not in self.__dict__:
+            self.__dict__["_base_flat"] = FlatBase.of(flatten(
+                self.kind, self.offsets, self.px, self.py, self.pz,
+                np.arange(self.num_features)))
+        return self.__dict__["_base_flat"]
+
+    def _flat(self, sel: np.ndarray, whole: bool = False) -> Flat:
+        """`flatten` of the features `sel`: from the (root's) flattening of all features
+        when there is one, or `whole` (sel is all features: it is then built, and kept)."""
+        if self.parent is not None:
+            return flatten_from(self._base(), self.parent[1][sel])
+        if whole:
+            return self._base().fl
+        if "_base_flat" in self.__dict__:
+            return flatten_from(self.__dict__["_base_flat"], sel)
+        return flatten(self.kind, self.offsets, self.px, self.py, self.pz, sel)
+
+    def _select(self, ox: float, oy: float, num: int) -> np.ndarray | None:
+        """The features that can hold the `num` pieces nearest to (ox, oy): None when that
+        is all of them."""
         # A piece is never nearer than its feature and every feature has a piece at its own
         # distance, so the nearest `num` pieces belong to features no farther than the
         # num-th nearest feature.
-        if sel.size > num:
-            d2_sel = d2_feature[sel]
-            sel = sel[d2_sel <= np.partition(d2_sel, num - 1)[num - 1]]
-        fl = _flatten(self.kind, self.offsets, self.px, self.py, self.pz, sel)
+        if self.num_features <= num:
+            return None
+        ex, ey = self.px - ox, self.py - oy
+        d2_point = ex * ex + ey * ey  # squared distances rank like distances
+        d2_feature = np.minimum.reduceat(d2_point, self.offsets[:-1])  # features have points
+        sel = np.flatnonzero(d2_feature <= np.partition(d2_feature, num - 1)[num - 1])
+        return None if sel.size == self.num_features else sel
 
-        length = fl.arc[fl.last] - fl.arc[fl.first]
-        if max_length_m > 0:
-            n_pieces = np.maximum(1, np.ceil(length / max_length_m - 1e-9)).astype(np.int64)
-        else:
-            n_pieces = np.ones(sel.size, np.int64)
-        piece_len = length / n_pieces
-        piece_feat = np.repeat(np.arange(sel.size), n_pieces)
-        piece_first = np.concatenate([[0], np.cumsum(n_pieces)[:-1]])
-        piece_j = np.arange(piece_feat.size) - piece_first[piece_feat]
+    def _layout(self, sel: np.ndarray, k: int, max_length_m: float, whole: bool = False
+                ) -> _Layout:
+        """The pieces of the features `sel` (`whole`: all of them), resampled (independent
+        of the query point)."""
+        fl = self._flat(sel, whole)
+        from features import _pieces_jit
 
-        t = np.linspace(0.0, 1.0, k)
-        g = (fl.arc[fl.first[piece_feat]][:, None]
-             + (piece_j[:, None] + t[None, :]) * piece_len[piece_feat][:, None])
-        qx, qy, _, seg = _at(fl, piece_feat, g)
+        (piece_feat, piece_j, n_pieces, piece_len, qx, qy, qz, seg, vstart,
+         hit) = _pieces_jit.layout(fl.arc, fl.x, fl.y, fl.z, fl.first, fl.last, fl.feature_of,
+                                   np.linspace(0.0, 1.0, k), float(max_length_m))
+        return _Layout(fl, sel, piece_feat, piece_j, n_pieces, piece_len, qx, qy, qz, seg,
+                       vstart, hit)
 
+    def _all_layout(self, k: int, max_length_m: float) -> _Layout:
+        """`_layout` of every feature, built once per (k, max_length_m) and kept: a query
+        that selects all features (few features, or many pieces asked for, as the
+        evaluation-only lanes and road edges are) then only ranks the pieces."""
+        cache = self.__dict__.setdefault("_all_layouts", {})
+        key = (int(k), float(max_length_m))
+        if key not in cache:
+            cache[key] = self._layout(np.arange(self.num_features), k, max_length_m, True)
+        return cache[key]
+
+    def _pieces(self, origin: np.ndarray, num: int, k: int, max_length_m: float
+                ) -> tuple[_Layout, np.ndarray]:
+        """(the candidate pieces, the `num` (or fewer) of them nearest to origin (2,), nearest
+        first); num >= 1, some feature."""
+        ox, oy = float(origin[0]), float(origin[1])
+        sel = self._select(ox, oy, num)
+        lay = self._all_layout(k, max_length_m) if sel is None else \
+            self._layout(sel, k, max_length_m)
         # Piece distance: its resampled points and the original vertices inside it.
-        d2_piece = ((qx - ox) ** 2 + (qy - oy) ** 2).min(axis=1)
-        pl = piece_len[fl.feature_of]
-        s_local = fl.arc - fl.arc[fl.first][fl.feature_of]
-        j = np.floor(s_local / np.where(pl > _EPS, pl, np.inf)).astype(np.int64)
-        vpiece = piece_first[fl.feature_of] + np.minimum(j, n_pieces[fl.feature_of] - 1)
-        vstart = np.flatnonzero(np.concatenate([[True], vpiece[1:] != vpiece[:-1]]))
-        hit = vpiece[vstart]  # sorted, unique
-        d2_piece[hit] = np.minimum(d2_piece[hit],
-                                   np.minimum.reduceat(d2_point[fl.src], vstart))
-        order = np.argsort(d2_piece, kind="stable")[:num]
-        return _Pieces(fl, sel, piece_feat, piece_j, n_pieces, piece_len, order, qx, qy, seg)
+        d2_piece = ((lay.qx - ox) ** 2 + (lay.qy - oy) ** 2).min(axis=1)
+        hit = lay.hit  # sorted, unique
+        ex, ey = lay.fl.x - ox, lay.fl.y - oy  # squared distances of the vertices
+        d2_piece[hit] = np.minimum(d2_piece[hit], np.minimum.reduceat(ex * ex + ey * ey,
+                                                                      lay.vstart))
+        return lay, np.argsort(d2_piece, kind="stable")[:num]
 
     def nearest_pieces(self, origin: np.ndarray, num: int, points_per_piece: int,
                        max_length_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -312,17 +349,11 @@ class MapPolylines:
         if num <= 0 or self.num_features == 0:
             return (np.zeros((0, k, 2)), np.zeros((0, k, 2)),
                     np.zeros((0, NUM_ATTRIBUTES), np.float32))
-        pc = self._pieces(origin, num, k, max_length_m)
-        fl, order = pc.fl, pc.order
-        if fl.ux.size:
-            sidx = np.minimum(pc.seg, fl.ux.size - 1)
-            has_len = (fl.last > fl.first)[pc.feat][:, None]
-            dx, dy = np.where(has_len, fl.ux[sidx], 0.0), np.where(has_len, fl.uy[sidx], 0.0)
-        else:
-            dx, dy = np.zeros_like(pc.qx), np.zeros_like(pc.qy)
-        points = np.stack([pc.qx[order], pc.qy[order]], axis=-1)
+        lay, order = self._pieces(origin, num, k, max_length_m)
+        dx, dy = lay.directions()
+        points = np.stack([lay.qx[order], lay.qy[order]], axis=-1)
         directions = np.stack([dx[order], dy[order]], axis=-1)
-        return points, directions, self.attributes[pc.sel[pc.feat[order]]]
+        return points, directions, self.attributes[lay.sel[lay.feat[order]]]
 
     def nearest_pieces_3d(self, origin: np.ndarray, num: int, points_per_piece: int,
                           max_length_m: float
@@ -338,22 +369,8 @@ class MapPolylines:
         k = points_per_piece
         if num <= 0 or self.num_features == 0:
             return np.zeros((0, k, 3)), np.zeros((0, 2, 3)), np.zeros((0, 2), bool)
-        pc = self._pieces(origin, num, k, max_length_m)
-        fl, o = pc.fl, pc.order
-        feat, j = pc.feat[o], pc.j[o]
-        first, last = fl.first[feat], fl.last[feat]
-        start = fl.arc[first]
-        total = fl.arc[last] - start
-        step = pc.length[feat] / (k - 1)
-        closed = (np.hypot(fl.x[last] - fl.x[first], fl.y[last] - fl.y[first]) <= CLOSED_TOL_M) \
-            & (last > first)
-        piece = pc.length[feat][:, None]
-        qx, qy, qz, _ = _at(fl, feat, start[:, None]
-                            + (j[:, None] + np.linspace(0.0, 1.0, k)[None]) * piece)
-        before = np.where(j > 0, j * pc.length[feat] - step, total - step)
-        after = np.where(j < pc.count[feat] - 1, (j + 1) * pc.length[feat] + step, step)
-        ex, ey, ez, _ = _at(fl, feat, start[:, None] + np.stack([before, after], -1))
-        valid = np.stack([(j > 0) | closed, (j < pc.count[feat] - 1) | closed], -1) \
-            & (step > _EPS)[:, None]
-        ends = np.where(valid[..., None], np.stack([ex, ey, ez], -1), 0.0)
-        return np.stack([qx, qy, qz], -1), ends, valid
+        lay, order = self._pieces(origin, num, k, max_length_m)
+        if lay.sel.size == self.num_features:  # the kept layout: its 3-d pieces are kept too
+            pts, ends, valid = lay.pieces_3d(None)
+            return pts[order], ends[order], valid[order]
+        return lay.pieces_3d(order)

@@ -88,7 +88,7 @@ def features_shard(task: FeatureTask, config: dict
             raise StageError(f"{where}: scenario {scenario.scenario_id}, the curation report "
                              f"has {expect} (was the shard changed after curation?)")
         try:
-            scene = prepare_scene(scenario, cfg)
+            scene = prepare_scene(scenario, cfg, eval_arrays=True)
         except ValueError as e:
             raise StageError(f"{where}: {e}") from None
         for ego in wanted[raw.index]:
