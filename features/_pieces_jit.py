@@ -253,3 +253,51 @@ def flatten_segments(feature_of, first, last, dx, dy, seg_len, eps):
                 fx[i], fy[i] = 0.0, 0.0
         ux, uy = fx, fy
     return arc, ux, uy
+
+
+@njit(cache=True)
+def select(px, py, offsets, ox, oy, num):
+    """MapPolylines._select for more than `num` features: the features no farther from
+    (ox, oy) than the num-th nearest (squared distance of their nearest point), sorted."""
+    nf = offsets.size - 1
+    d2 = np.empty(nf)
+    for f in range(nf):
+        m = np.inf
+        for i in range(offsets[f], offsets[f + 1]):
+            ex, ey = px[i] - ox, py[i] - oy
+            v = ex * ex + ey * ey
+            if v < m or i == offsets[f]:
+                m = v
+        d2[f] = m
+    cut = np.partition(d2, num - 1)[num - 1]
+    return np.flatnonzero(d2 <= cut)
+
+
+@njit(cache=True)
+def rank(qx, qy, fx, fy, vstart, hit, ox, oy, num):
+    """The `num` nearest pieces, nearest first (ties by index): a piece's squared distance
+    is that of its nearest resampled point or original vertex (runs `vstart` of the flat
+    vertices fx, fy, in piece `hit`)."""
+    n, k = qx.shape
+    d2 = np.empty(n)
+    for p in range(n):
+        m = np.inf
+        for c in range(k):
+            dx, dy = qx[p, c] - ox, qy[p, c] - oy
+            v = dx * dx + dy * dy
+            if v < m or c == 0:
+                m = v
+        d2[p] = m
+    q = fx.size
+    for r in range(vstart.size):
+        end = vstart[r + 1] if r + 1 < vstart.size else q
+        m = np.inf
+        for i in range(vstart[r], end):
+            ex, ey = fx[i] - ox, fy[i] - oy
+            v = ex * ex + ey * ey
+            if v < m or i == vstart[r]:
+                m = v
+        h = hit[r]
+        if m < d2[h]:
+            d2[h] = m
+    return np.argsort(d2, kind="mergesort")[:num]

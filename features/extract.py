@@ -75,7 +75,7 @@ def _eval_pieces(p: MapPolylines, origin: np.ndarray, num: int, config: FeatureC
     if heights:
         pts, ends, ends_valid = p.nearest_pieces_3d(origin, num + 1, k, length)
     else:
-        pts, _, _ = p.nearest_pieces(origin, num + 1, k, length)
+        pts = p.nearest_points(origin, num + 1, k, length)
         ends, ends_valid = np.zeros((len(pts), 2, 3)), np.zeros((len(pts), 2), bool)
     if len(pts) <= num:
         return pts, ends, ends_valid, EVAL_ALL_M

@@ -291,10 +291,9 @@ class MapPolylines:
         # num-th nearest feature.
         if self.num_features <= num:
             return None
-        ex, ey = self.px - ox, self.py - oy
-        d2_point = ex * ex + ey * ey  # squared distances rank like distances
-        d2_feature = np.minimum.reduceat(d2_point, self.offsets[:-1])  # features have points
-        sel = np.flatnonzero(d2_feature <= np.partition(d2_feature, num - 1)[num - 1])
+        from features import _pieces_jit
+
+        sel = _pieces_jit.select(self.px, self.py, self.offsets, ox, oy, num)
         return None if sel.size == self.num_features else sel
 
     def _layout(self, sel: np.ndarray, k: int, max_length_m: float, whole: bool = False
@@ -329,12 +328,10 @@ class MapPolylines:
         lay = self._all_layout(k, max_length_m) if sel is None else \
             self._layout(sel, k, max_length_m)
         # Piece distance: its resampled points and the original vertices inside it.
-        d2_piece = ((lay.qx - ox) ** 2 + (lay.qy - oy) ** 2).min(axis=1)
-        hit = lay.hit  # sorted, unique
-        ex, ey = lay.fl.x - ox, lay.fl.y - oy  # squared distances of the vertices
-        d2_piece[hit] = np.minimum(d2_piece[hit], np.minimum.reduceat(ex * ex + ey * ey,
-                                                                      lay.vstart))
-        return lay, np.argsort(d2_piece, kind="stable")[:num]
+        from features import _pieces_jit
+
+        return lay, _pieces_jit.rank(lay.qx, lay.qy, lay.fl.x, lay.fl.y, lay.vstart, lay.hit,
+                                     ox, oy, num)
 
     def nearest_pieces(self, origin: np.ndarray, num: int, points_per_piece: int,
                        max_length_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -354,6 +351,14 @@ class MapPolylines:
         points = np.stack([lay.qx[order], lay.qy[order]], axis=-1)
         directions = np.stack([dx[order], dy[order]], axis=-1)
         return points, directions, self.attributes[lay.sel[lay.feat[order]]]
+
+    def nearest_points(self, origin: np.ndarray, num: int, points_per_piece: int,
+                       max_length_m: float) -> np.ndarray:
+        """The points (n, K, 2) of :meth:`nearest_pieces` only."""
+        if num <= 0 or self.num_features == 0:
+            return np.zeros((0, points_per_piece, 2))
+        lay, order = self._pieces(origin, num, points_per_piece, max_length_m)
+        return np.stack([lay.qx[order], lay.qy[order]], axis=-1)
 
     def nearest_pieces_3d(self, origin: np.ndarray, num: int, points_per_piece: int,
                           max_length_m: float
