@@ -87,6 +87,6 @@ def flatten_from(base: FlatBase, features: np.ndarray) -> Flat:
     from features import _pieces_jit
 
     b = base.fl
-    return Flat(*_pieces_jit.flatten_from(b.x, b.y, b.z, b.src, b.first, b.last, base.seg_len,
-                                           base.ux, base.uy,
-                                           np.ascontiguousarray(features, np.int64)))
+    return Flat(*_pieces_jit.flatten_from(b.x, b.y, b.z, b.src, b.first, b.last,
+                                          base.seg_len, base.ux, base.uy,
+                                          np.ascontiguousarray(features, np.int64)))

@@ -2,7 +2,14 @@
 
 :class:`MapPolylines` is built once per scenario (cheap: per-feature attributes, contiguous
 coordinates); for one ego, :meth:`MapPolylines.nearest_pieces` gives the P nearest polyline
-pieces, each resampled to K points, in the world frame. Everything is vectorised over points.
+pieces, each resampled to K points, in the world frame.
+
+Work shared between queries (the same values as computing it per query): a MapPolylines
+keeps the flattening of all its features (:mod:`features.flatten`) once a query needs it,
+and its subsets (:meth:`MapPolylines.subset`) use their root's; a query that selects every
+feature (as the evaluation-only lanes and road edges do: they ask for more pieces than most
+scenarios have features) lays the pieces out once and then only ranks them. The loops are
+compiled (:mod:`features._pieces_jit`), bit for bit the numpy expressions they replace.
 
 Rules:
 
@@ -67,6 +74,11 @@ CLOSED_TOL_M = 0.01
 """A polyline whose first and last vertex are this close (x, y) is closed (a cycle)."""
 
 
+def _f64(a: np.ndarray) -> np.ndarray:
+    """`a` (a fresh array, from fancy indexing) as float64, without a second copy."""
+    return a.astype(np.float64, copy=False)
+
+
 def signal_states_at(signals: TrafficSignals, step: int) -> tuple[np.ndarray, np.ndarray]:
     """Lane ids (sorted, unique) with a signal state at `step`, and that state (the last
     listed for the lane when one lane is listed twice)."""
@@ -115,8 +127,8 @@ class _Layout:
     fl: the flattened features; sel: (F',) their indices in the MapPolylines; feat, j: (n,)
     each piece's position in `fl` and its index along its feature; count, length: (F',)
     pieces per feature and their arc length; qx, qy, qz, seg: (n, K) resampled points and
-    the flat segment each lies on; vstart, hit: the flat vertices in runs by the piece they fall
-    in (first vertex of each run, its piece; sorted, unique).
+    the flat segment each lies on; vstart, hit: the flat vertices in runs by the piece they
+    fall in (first vertex of each run, its piece; sorted, unique).
     """
 
     fl: Flat
@@ -139,7 +151,8 @@ class _Layout:
             if fl.ux.size:
                 sidx = np.minimum(self.seg, fl.ux.size - 1)
                 has_len = (fl.last > fl.first)[self.feat][:, None]
-                dirs = (np.where(has_len, fl.ux[sidx], 0.0), np.where(has_len, fl.uy[sidx], 0.0))
+                dirs = (np.where(has_len, fl.ux[sidx], 0.0),
+                        np.where(has_len, fl.uy[sidx], 0.0))
             else:
                 dirs = (np.zeros_like(self.qx), np.zeros_like(self.qy))
             self.__dict__["_dirs"] = dirs
@@ -223,7 +236,7 @@ class MapPolylines:
         npts = mf.num_points()
         features = np.flatnonzero(np.isin(mf.kind, codes) & (npts > 0)).astype(np.int64)
         src = _gather(mf.point_offsets, npts, features)
-        px, py = mf.points[src, 0].astype(np.float64), mf.points[src, 1].astype(np.float64)
+        px, py = _f64(mf.points[src, 0]), _f64(mf.points[src, 1])
         # Corrupt points (NaN, inf, or finite but beyond any real coordinate) make their
         # feature unselectable: they would become inf in the float32 store, and a 1e9 m
         # segment would be cut into ~1e8 pieces. Only the selectable kinds' points are looked at.
@@ -235,8 +248,8 @@ class MapPolylines:
             keep = bad[ends[1:]] == bad[ends[:-1]]
             features = features[keep]
             src = _gather(mf.point_offsets, npts, features)
-            px, py = mf.points[src, 0].astype(np.float64), mf.points[src, 1].astype(np.float64)
-        pz = mf.points[src, 2].astype(np.float64)
+            px, py = _f64(mf.points[src, 0]), _f64(mf.points[src, 1])
+        pz = _f64(mf.points[src, 2])
         pz = np.where(np.abs(pz) <= MAX_ABS_COORDINATE, pz, 0.0)
         offsets = np.concatenate([[0], np.cumsum(npts[features])]).astype(np.int64)
         lanes, states = signal_states_at(signals, current_step)
