@@ -115,6 +115,7 @@ CONSTRAINTS: dict[str, dict[str, Any]] = {
     "simulate.k": {"min": 1},
     "simulate.num_steps": {"min": 1},
     "simulate.guidance_weight": {"min": 0.0},
+    "simulate.guidance_active_fraction": {"min": 0.0, "max": 1.0},
     "simulate.train_preset": {"choices": ("train",) + PRESETS},
     "simulate.batch_scenes": {"min": 1},
     "simulate.figure_scenes": {"min": 0},

@@ -53,7 +53,8 @@ PAPER = {
                               "diffusion_guided"],
                  "select": ["cost", "medoid"], "agents": ["log", "idm"], "replan_every": 10,
                  "replan_sweep": [5, 20], "k": 16, "num_steps": 20, "seed": 0,
-                 "guidance_weight": 4.0, "train_preset": "train", "models": "",
+                 "guidance_weight": 4.0, "guidance_active_fraction": 0.2,
+                 "train_preset": "train", "models": "",
                  "batch_scenes": 64, "figure_scenes": 3, "animation": True},
 }
 

@@ -7,7 +7,8 @@ runs (pipelines.simulation.runs): every planner of `planners` (diffusion with ea
 `select`, guided diffusion with the first) under each mode of `agents`, and the replan
 period sweep. The models are evaluate's (the same lookup: the resolved `[train]` section
 with `simulate.train_preset`, or `simulate.models`); the guided planner uses evaluate's
-cost guidance without the oracle route cost, at `guidance_weight`.
+cost guidance without the oracle route cost, at `guidance_weight`, on the last
+`guidance_active_fraction` of its DDIM steps (its own: N = 20 here, evaluate's N = 100).
 
 Shards are Dask tasks (pipelines.simulation.task); a killed run resumes from the shards
 already done. Artifact layout::
@@ -22,7 +23,7 @@ already done. Artifact layout::
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -110,6 +111,8 @@ def setup(ctx: RunContext) -> Setup:
     models = _models(ctx, config, latents, features, all_runs(plan), refs)
     ev = ctx.section(evaluate.STAGE)
     guidance = guidance_config(ev, "no_oracle")
+    guidance = replace(guidance, schedule=replace(
+        guidance.schedule, active_fraction=config["guidance_active_fraction"]))
     config["sampling"] = {k: ev[k] for k in ("eta", "clip_sample", "init_noise_scale")}
     config["guidance"] = asdict(guidance)
     # the simulator's own settings are fingerprinted too: a changed gain is a new artifact
