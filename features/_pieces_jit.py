@@ -137,22 +137,31 @@ def layout(arc, x, y, z, first, last, feature_of, t, max_length_m):
 
 
 @njit(cache=True)
+def _vertex_arrays(counts):
+    """(first, last) vertex of each feature laid out one after another with `counts`
+    vertices each, and the empty per-vertex arrays x, y, z, src, feature_of."""
+    first = np.empty(counts.size, np.int64)
+    last = np.empty(counts.size, np.int64)
+    total = 0
+    for i in range(counts.size):
+        first[i] = total
+        total += counts[i]
+        last[i] = total - 1
+    return (first, last, np.empty(total), np.empty(total), np.empty(total),
+            np.empty(total, np.int64), np.empty(total, np.int64))
+
+
+@njit(cache=True)
 def flatten_from(bx, by, bz, bsrc, bfirst, blast, bseg_len, bux, buy, features):
     """flatten.flatten_from: (x, y, z, src, feature_of, first, last, arc, ux, uy,
     seg_len) of `features` from the flattening of all features (b*; per-segment arrays
     padded to one entry per vertex). arc is np.cumsum's sequential sum."""
     nf = features.size
-    first = np.empty(nf, np.int64)
-    last = np.empty(nf, np.int64)
-    total = 0
+    counts = np.empty(nf, np.int64)
     for i in range(nf):
-        f = features[i]
-        first[i] = total
-        total += blast[f] - bfirst[f] + 1
-        last[i] = total - 1
-    x, y, z = np.empty(total), np.empty(total), np.empty(total)
-    src = np.empty(total, np.int64)
-    feature_of = np.empty(total, np.int64)
+        counts[i] = blast[features[i]] - bfirst[features[i]] + 1
+    first, last, x, y, z, src, feature_of = _vertex_arrays(counts)
+    total = x.size
     nseg = max(total - 1, 0)
     seg_len, ux, uy = np.empty(nseg), np.empty(nseg), np.empty(nseg)
     q = 0
@@ -176,17 +185,11 @@ def flatten_vertices(offsets, px, py, pz, features, closed):
     """flatten.flatten's vertices: (x, y, z, src, feature_of, first, last, dx, dy) of
     `features` (a closed one's first vertex repeated at its end)."""
     nf = features.size
-    first = np.empty(nf, np.int64)
-    last = np.empty(nf, np.int64)
-    total = 0
+    counts = np.empty(nf, np.int64)
     for i in range(nf):
-        f = features[i]
-        first[i] = total
-        total += offsets[f + 1] - offsets[f] + (1 if closed[i] else 0)
-        last[i] = total - 1
-    x, y, z = np.empty(total), np.empty(total), np.empty(total)
-    src = np.empty(total, np.int64)
-    feature_of = np.empty(total, np.int64)
+        counts[i] = offsets[features[i] + 1] - offsets[features[i]] + (1 if closed[i] else 0)
+    first, last, x, y, z, src, feature_of = _vertex_arrays(counts)
+    total = x.size
     q = 0
     for i in range(nf):
         f = features[i]
