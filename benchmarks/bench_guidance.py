@@ -3,12 +3,15 @@
     python benchmarks/bench_guidance.py                 # demo and paper model sizes
     python benchmarks/bench_guidance.py --sizes demo --repeats 3 --scenes 16
     python benchmarks/bench_guidance.py --features ART/features/<fp>   # a store's scenes
+    python benchmarks/bench_guidance.py --features ART/features/<fp> --model ART/train/<fp>/best.pt
 
 For each model size (the `demo` and `paper` presets' architectures, untrained: the time does
 not depend on the weights) one batch of `--scenes` synthetic scenes (benchmarks/_model_inputs:
 16 agents, 64 map polylines, as the store; lanes only, so the off-road cost takes the lane
 rule; `--features` takes the first scenes of a features artifact's split instead, e.g. one
-built with road edges in its map, whose off-road cost is the road-edge rule) is sampled with
+built with road edges in its map, whose off-road cost is the road-edge rule; `--model`
+samples with a trained checkpoint and its codec instead of the presets, so that with its
+store's `--features` and `--threads 2` it times what the evaluate stage runs) is sampled with
 K = 20, DDIM N = 100, unguided and
 with the default `models.guidance.GuidanceConfig` (its costs and schedule: the ones evaluate
 uses), alternately, `--repeats` times each. Printed: the median ms per scene of each and the
@@ -65,9 +68,15 @@ def _time(fn) -> float:
 
 def bench_size(name: str, arrays: dict[str, np.ndarray], codec: TorchTrajectoryCodec,
                args: argparse.Namespace) -> dict[str, float]:
-    cfg, _ = preset(name)
-    torch.manual_seed(0)
-    planner = Planner(LatentDiffusion(cfg), codec)
+    """One row: `name` a preset (an untrained model of its architecture, the given codec)
+    or, with --model, the checkpoint (its own model and codec)."""
+    if args.model is None:
+        cfg, _ = preset(name)
+        torch.manual_seed(0)
+        planner = Planner(LatentDiffusion(cfg), codec)
+    else:
+        planner = Planner.from_checkpoint(args.model)
+        cfg = planner.model.config
     rows = slice(0, args.scenes)
     batch = scene_batch(arrays, rows, cfg.goal, cfg.num_map_polylines)
     scene = scene_batch(arrays, rows, cfg.goal, 0)     # the costs see every stored polyline
@@ -119,6 +128,9 @@ def main() -> None:
                     help="a features artifact (ART/features/<fp>) whose scenes to sample "
                          "(default: synthetic scenes)")
     ap.add_argument("--split", default="validation", help="its split, with --features")
+    ap.add_argument("--model", type=Path, default=None,
+                    help="a trained checkpoint (ART/train/<fp>/best.pt) to sample with instead "
+                         "of the --sizes presets, e.g. with --features its store")
     ap.add_argument("--active-fraction", type=float, default=None,
                     help="override the schedule's share of guided steps")
     ap.add_argument("--inner-steps", type=int, default=None,
@@ -141,7 +153,7 @@ def main() -> None:
     print("| model | unguided ms/scene | guided ms/scene | ratio of medians | median pair "
           "ratio | denoiser step ms | guidance eval ms | guidance evals |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
-    for name in args.sizes.split(","):
+    for name in args.sizes.split(",") if args.model is None else ["checkpoint"]:
         r = bench_size(name, arrays, codec, args)
         print(f"| {name} | {r['unguided_ms']:.2f} | {r['guided_ms']:.2f} | "
               f"{r['guided_ms'] / r['unguided_ms']:.2f}x | {r['pair_ratio']:.2f}x | "
