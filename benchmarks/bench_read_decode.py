@@ -9,7 +9,8 @@ before timing). Decode is measured per record on one core: the fast path, the re
 WOMD sample (shared/womd_samples, when present), on the records of the shards in `--input`
 and on synthetic WOMD-sized records. Each record is also re-encoded as other writers lay it
 out (fields in descending order, defaults dropped, unknown fields, repeated scalars packed;
-tests/_reencode.py) and the fast path timed on it, with the ratio to the canonical encoding.
+tests/_reencode.py) and the fast path timed on it alternately with the record as written, with
+the median ratio of the two.
 """
 
 from __future__ import annotations
@@ -48,6 +49,19 @@ def _median_ms(fn, data: bytes, repeats: int) -> float:
     return statistics.median(times) * 1e3
 
 
+def _paired_median_ms(fn, a: bytes, b: bytes, repeats: int) -> tuple[float, float]:
+    """Median ms of fn(a) and of fn(b), timed alternately: the ratio of the two is then not
+    moved by the machine's drift between two blocks of runs (which moved it 0.9-2.1x here)."""
+    fn(a), fn(b)
+    ta, tb = [], []
+    for _ in range(repeats):
+        for data, times in ((a, ta), (b, tb)):
+            t = time.perf_counter()
+            fn(data)
+            times.append(time.perf_counter() - t)
+    return statistics.median(ta) * 1e3, statistics.median(tb) * 1e3
+
+
 def bench_read(records: list[bytes], mb: int, repeats: int) -> tuple[float, float]:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.tfrecord"
@@ -79,17 +93,18 @@ def decode_rows(name: str, records: list[bytes], repeats: int) -> list[tuple]:
         per_record = [_median_ms(fn, d, repeats) for d in records]
         rows.append((name, label, statistics.median(per_record), len(records),
                      statistics.median(len(d) for d in records) / 1e6))
-    canonical = rows[0][2]
     for label, options in ENCODINGS.items():
         variant = [reencode(d, pb.Scenario.DESCRIPTOR, **options) for d in records]
         tally = DecodeTally()
         for d in variant:
             decode_scenario(d, tally=tally)
-        per_record = [_median_ms(decode_scenario, d, repeats) for d in variant]
-        ms = statistics.median(per_record)
-        rows.append((name, f"fast, {label}", ms, len(records),
-                     statistics.median(len(d) for d in variant) / 1e6,
-                     f"{ms / canonical:.2f}x canonical, {tally.reference} on reference path"))
+        pairs = [_paired_median_ms(decode_scenario, d, v, repeats)
+                 for d, v in zip(records, variant)]
+        ratio = statistics.median(v / d for d, v in pairs)
+        rows.append((name, f"fast, {label}", statistics.median(v for _, v in pairs),
+                     len(records), statistics.median(len(d) for d in variant) / 1e6,
+                     f"{ratio:.2f}x canonical (timed alternately with it), "
+                     f"{tally.reference} on reference path"))
     return rows
 
 

@@ -142,3 +142,58 @@ def test_a_run_of_states_switching_between_layouts_of_one_length():
     expected = scenario_from_proto(pb.Scenario.FromString(data))
     assert list(expected.tracks.y[0]) == [2.0, 2.0, 0.0, 0.0, 2.0, 0.0]
     assert_same(decode_wire(data), expected)
+
+
+def _shuffled_state(rng, values, orders) -> bytes:
+    """One ObjectState with its fields in one of `orders` (permutations of the ten, some
+    left out), the values drawn from `values`."""
+    order = orders[rng.integers(len(orders))]
+    out = b""
+    for k in order:
+        if k < 3:
+            out += bytes([0x11 + 8 * k]) + struct.pack("<d", values[k])
+        elif k < 9:
+            out += bytes([0x2D + 8 * (k - 3)]) + struct.pack("<f", values[k])
+        else:
+            out += b"\x58" + bytes([int(values[k]) & 1])
+    return out
+
+
+def test_runs_of_states_and_points_in_many_field_orders_read_the_reference_values():
+    """States and map points in runs whose field order changes from message to message (more
+    orders than the walk keeps layouts of, some of one length, fields left out): every value
+    as the reference decoder reads it."""
+    import numpy as np
+
+    rng = np.random.default_rng(7)
+    orders = [list(rng.permutation(10)) for _ in range(5)] + [list(range(9, -1, -1))]
+    orders += [[k for k in o if k != 2] for o in orders[:2]]  # no z: a shorter layout
+    # the floats swapped among their places: every other key where it was
+    floats = iter([k for k in orders[0] if 3 <= k < 9][::-1])
+    orders.append([next(floats) if 3 <= k < 9 else k for k in orders[0]])
+    tracks = b""
+    for track_id in range(3):
+        states = b"".join(_ld(0x1A, _shuffled_state(rng, rng.normal(size=10) * 50, orders))
+                          for _ in range(40))
+        tracks += _ld(0x12, b"\x08" + bytes([track_id + 1]) + states) if len(states) < 128 \
+            else b"\x12" + _varint_bytes(len(states) + 2) + b"\x08" + bytes([track_id + 1]) + states
+    point_orders = [(0, 1, 2), (2, 1, 0), (1, 0, 2), (2, 0, 1), (0, 2, 1), (1, 2, 0), (0, 1)]
+    points = b""
+    for _ in range(60):
+        order = point_orders[rng.integers(len(point_orders))]
+        xyz = rng.normal(size=3) * 100
+        points += _ld(0x42, b"".join(bytes([0x09 + 8 * k]) + struct.pack("<d", xyz[k])
+                                     for k in order))
+    feature = b"\x08\x05" + b"\x1a" + _varint_bytes(len(points)) + points  # a lane
+    data = (_ld(0x2A, b"id") + tracks + b"\x42" + _varint_bytes(len(feature)) + feature)
+    expected = scenario_from_proto(pb.Scenario.FromString(data))
+    assert expected.tracks.x.shape == (3, 40) and len(expected.map_features.points) == 60
+    assert_same(decode_wire(data), expected)
+
+
+def _varint_bytes(n: int) -> bytes:
+    out = bytearray()
+    while n >= 0x80:
+        out.append(n & 0x7F | 0x80)
+        n >>= 7
+    return bytes(out + bytes([n]))

@@ -33,6 +33,8 @@ from womd_curation.wire_primitives import (
 # FeatureKind code of a MapFeature member -> the member's message type.
 _MEMBER = (-1, LANE, ROAD_LINE, ROAD_EDGE, STOP_SIGN, POLYGON, POLYGON, POLYGON)
 _MAX_DEPTH = 8
+# The key byte of each ObjectState value a run's plan writes: center_x..z, length..velocity_y.
+_STATE_KEY = (0x11, 0x19, 0x21, 0x2D, 0x35, 0x3D, 0x45, 0x4D, 0x55)
 @njit(cache=True)
 def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, feats, pts, entry,
          exits, stopl, sigi, sigp):
@@ -54,8 +56,10 @@ def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, fea
     lay = np.zeros((3, _SLOTS, _LAYOUT), np.int64)
     learned = np.zeros(3, np.int64)  # layouts learned so far, per type
     cur = np.zeros(_LAYOUT, np.int64)
-    plan = np.zeros((6, _MAX_FIELDS), np.int64)  # the plan of a run's layout
-    po, pt, pd, pk, pv, ps = plan[0], plan[1], plan[2], plan[3], plan[4], plan[5]
+    plan = np.zeros((4, _MAX_FIELDS), np.int64)  # the plan of a run's layout
+    po, pt, pk, pv = plan[0], plan[1], plan[2], plan[3]
+    dst = np.full(13, -1, np.int64)
+    valid_len = 1
     learning = False
     learn_t = learn_start = 0
     ok = True
@@ -287,25 +291,39 @@ def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, fea
                     # length and a learned layout, with the bookkeeping of the general path.
                     kb = buf[key_at]
                     run = kend - key_at == 1 and (t == 0 or (t == 1 and m != STOP_SIGN))
-                    # The layout as a plan: offset, key, destination (0-2 st64, 3-8 st32,
-                    # 9 st8, 10-12 pts, -1 unknown), key and value length, simple; checked
-                    # while written.
+                    # The layout as a plan: per field its offset, key, key and value
+                    # length (po, pt, pk, pv); per output
+                    # value (dst: 0-2 st64, 3-8 st32, 9 st8, 10-12 pts) the offset of its
+                    # bytes, -1 where the layout has none (the default, 0). A later field
+                    # of the same number overwrites an earlier one: the last one wins.
                     pn = lay[t, slot, 1] if run else -1
                     plen = lay[t, slot, 0]
+                    for k in range(13):
+                        dst[k] = -1
+                    simple = run and lay[t, slot, 2] == 1
                     for j in range(pn):
                         tag, kl = lay[t, slot, 4 + 4 * j], lay[t, slot, 5 + 4 * j]
                         vl = lay[t, slot, 6 + 4 * j]
                         f, w = tag >> 3, tag & 7
-                        po[j], pt[j], pd[j], pk[j], pv[j] = lay[t, slot, 3 + 4 * j], tag, -1, kl, vl
-                        ps[j] = kl == 1 and w != 2 and (w != 0 or vl == 1)
+                        po[j], pt[j], pk[j], pv[j] = lay[t, slot, 3 + 4 * j], tag, kl, vl
                         if kl != 1:
                             continue
+                        d = -1
                         if t == 0 and ((w == 1 and 2 <= f <= 4) or (w == 5 and 5 <= f <= 10)):
-                            pd[j] = f - 2
+                            d = f - 2
                         elif t == 0 and w == 0 and f == 11:
-                            pd[j] = 9
+                            d, valid_len = 9, vl
                         elif t == 1 and w == 1 and f <= 3:
-                            pd[j] = 9 + f
+                            d = 9 + f
+                        if d >= 0:
+                            dst[d] = po[j] + 1
+                    # By destination: every field of a simple layout is a distinct output
+                    # value, whose key the destination fixes; the check and the read then
+                    # go destination by destination with no loop over the plan.
+                    bydest = simple and pn == 13 - np.sum(dst < 0)
+                    if simple:  # pv: the mask of a one-byte varint's continuation bit
+                        for j in range(pn):
+                            pv[j] = 0x80 if (pt[j] & 7) == 0 else 0
                     while run and pos + 1 < lim and buf[pos] == kb and buf[pos + 1] < 0x80:
                         start = pos + 2
                         sub = start + np.int64(buf[pos + 1])
@@ -331,42 +349,60 @@ def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, fea
                             pos = sub
                             continue
                         if pn >= 0 and sub - start == plen:
-                            # Written before the checks pass: on a mismatch the row is
-                            # zeroed and read again below, or by the general path.
-                            row = sc[NSTATE] if t == 0 else sc[NPT]
-                            if t == 0:
-                                _zero_state(st64, st32, st8, row)
-                            else:
-                                pts[row, 0] = pts[row, 1] = pts[row, 2] = 0
-                            good = True
-                            for j in range(pn):
-                                o = start + po[j]
-                                if ps[j]:
-                                    if buf[o] != pt[j] or ((pt[j] & 7) == 0 and buf[o + 1] >= 0x80):
-                                        good = False
+                            # Checked by the plan's fields, or (by destination) while read: a
+                            # row that fails is not counted, the paths below write it again.
+                            bad = 0
+                            if not bydest and simple:  # one byte per field, no branch
+                                for j in range(pn):
+                                    o = start + po[j]
+                                    bad |= (np.int64(buf[o]) ^ pt[j]) | (
+                                        np.int64(buf[o + 1]) & pv[j])
+                            elif not bydest:
+                                for j in range(pn):
+                                    if not _field_matches(buf, start + po[j], pt[j], pk[j],
+                                                          pv[j]):
+                                        bad = 1
                                         break
-                                elif not _field_matches(buf, o, pt[j], pk[j], pv[j]):
-                                    good = False
-                                    break
-                                d = pd[j]
-                                if 0 <= d < 3:
-                                    st64[d, row] = _i64(buf, o + 1)
-                                elif 3 <= d < 9:
-                                    st32[d - 3, row] = _u32(buf, o + 1)
-                                elif d == 9:
-                                    v, _ = _varint(buf, o + 1, o + 1 + pv[j])
-                                    st8[row] = 1 if v != 0 else 0
-                                elif d >= 10:
-                                    pts[row, d - 10] = _i64(buf, o + 1)
-                            if good:
-                                if t == 0:
+                            if bad == 0 and t == 0:
+                                row = sc[NSTATE]
+                                for k in range(9):
+                                    o = start + dst[k]
+                                    if o < start:
+                                        v = 0
+                                    elif k < 3:
+                                        v = _i64(buf, o)
+                                    else:
+                                        v = np.int64(_u32(buf, o))
+                                    if bydest and o >= start:
+                                        bad |= np.int64(buf[o - 1]) ^ _STATE_KEY[k]
+                                    if k < 3:
+                                        st64[k, row] = v
+                                    else:
+                                        st32[k - 3, row] = np.uint32(v)
+                                o = start + dst[9]
+                                v = 0
+                                if o >= start:
+                                    v, _ = _varint(buf, o, o + valid_len)
+                                    if bydest:
+                                        bad |= (np.int64(buf[o - 1]) ^ 0x58) | (buf[o] & 0x80)
+                                st8[row] = 1 if v != 0 else 0
+                                if bad == 0:
                                     sc[NSTATE] += 1
                                     tracks[track, 2] += 1
-                                else:
+                                    pos = sub
+                                    continue
+                            elif bad == 0:
+                                row = sc[NPT]
+                                for k in range(3):
+                                    o = start + dst[10 + k]
+                                    pts[row, k] = _i64(buf, o) if o >= start else 0
+                                    if bydest and o >= start:
+                                        bad |= np.int64(buf[o - 1]) ^ (0x09 + 8 * k)
+                                if bad == 0:
                                     sc[NPT] += 1
                                     feats[feat, 5] += 1
-                                pos = sub
-                                continue
+                                    pos = sub
+                                    continue
                         slot = _match(lay, t, buf, start, sub - start)
                         if slot < 0:
                             break
