@@ -15,7 +15,9 @@ store (so input digests are computed, as on a first run), median of `--repeats`:
   features" is kept samples per second of both commands together;
 - `run data` (curate .. latents) with `--workers 1` and `--workers 2` on `--shards` shards
   of synthetic real-size records (whatever `--records`: PCA cannot fit copies of one scene),
-  the speed-up, and the driver's serial share of the 2-worker run: the part of its wall time
+  and with `--scheduler` on a LocalCluster of `--cluster` processes started beforehand (its
+  start not timed; more processes than cores only simulate a larger machine's driver), the
+  speed-ups, and the driver's serial share of each: the part of its wall time
   outside the shard tasks, from the stages' own timings (`pipelines run` logs per stage
   "built in S s"; the shard-task phases are timed in-process by wrapping
   `pipelines.execution.run_tasks`, see `_SHARE`).
@@ -30,6 +32,7 @@ On a shared machine the numbers are noisy: compare medians, and rerun.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -118,12 +121,38 @@ def curate_features(tree: Path, shards: Path, art: Path, overrides: list[str]) -
             "kept": _count(out_f, "features", "samples")}
 
 
-def run_data(tree: Path, shards: Path, art: Path, overrides: list[str], workers: int
-             ) -> tuple[float, float]:
+def run_data(tree: Path, shards: Path, art: Path, overrides: list[str], workers: int,
+             scheduler: str | None = None) -> tuple[float, float]:
     """Wall of `run data` (fresh store) and the time of its shard-task phases."""
+    where = ["--scheduler", scheduler] if scheduler else ["--workers", str(workers)]
     wall, _, out = cli(tree, "run", "data", "--input", str(shards), "--artifacts", str(art),
-                    "--workers", str(workers), "--no-progress", *overrides, script=_SHARE)
+                       *where, "--no-progress", *overrides, script=_SHARE)
     return wall, sum(float(x) for x in re.findall(r"^tasks ([\d.]+)$", out, re.M))
+
+
+_CLUSTER = """
+import sys
+from distributed import LocalCluster
+with LocalCluster(n_workers=int(sys.argv[1]), threads_per_worker=1, processes=True,
+                  dashboard_address=":0") as cluster:
+    print(cluster.scheduler_address, flush=True)
+    sys.stdin.read()  # until the benchmark closes it
+"""
+
+
+@contextlib.contextmanager
+def scheduler_of(tree: Path, workers: int):
+    """The address of a LocalCluster of `workers` processes running `tree`'s code (its own
+    process; stopped on leaving)."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    proc = subprocess.Popen([sys.executable, "-c", _CLUSTER, str(workers)], cwd=tree, env=env,
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                            stderr=subprocess.DEVNULL)
+    try:
+        yield proc.stdout.readline().strip()
+    finally:
+        proc.stdin.close()
+        proc.wait(timeout=60)
 
 
 def _report_tree(name: str, one: list[dict], many: list[dict], helps: list[float]) -> None:
@@ -166,6 +195,9 @@ def main() -> None:
                          "base worktree and this one) to interleave their runs")
     ap.add_argument("--skip-scaling", action="store_true", help="leave out `run data` 1 -> 2")
     ap.add_argument("--only-scaling", action="store_true", help="only `run data` 1 -> 2")
+    ap.add_argument("--cluster", type=int, default=4,
+                    help="also `run data --scheduler` on a LocalCluster of this many processes "
+                         "started beforehand (0: not)")
     args = ap.parse_args()
     trees = [t.resolve() for t in args.tree] or [REPO]
     med = statistics.median
@@ -197,20 +229,30 @@ def main() -> None:
         # Synthetic scenes: PCA cannot fit copies of one scenario (rank 1).
         synth = work / "synth"
         make_shards(synth, "synthetic", args.per_shard, args.shards)
-        walls = {(t, w): [] for t in trees for w in (1, 2)}
+        counts = (1, 2) + ((args.cluster,) if args.cluster else ())
+        walls = {(t, w): [] for t in trees for w in counts}
         for r in range(args.repeats):
             for i, tree in enumerate(trees):
-                for w in (1, 2):
-                    walls[tree, w].append(run_data(tree, synth, work / f"d{i}-{w}-{r}", [], w))
+                for w in counts:
+                    if w == args.cluster:  # --scheduler: a cluster started beforehand
+                        with scheduler_of(tree, w) as address:
+                            walls[tree, w].append(run_data(
+                                tree, synth, work / f"d{i}-s{w}-{r}", [], w, address))
+                    else:
+                        walls[tree, w].append(run_data(tree, synth, work / f"d{i}-{w}-{r}", [],
+                                                       w))
         print(f"\nrun data, {args.shards} shards of {args.per_shard} synthetic real-size "
-              f"records (ego = sdc); target >= 1.8x")
+              f"records (ego = sdc); target >= 1.8x at 2 workers. Serial share: the part of "
+              f"the wall time outside the shard tasks")
         for tree in trees:
             w1 = med(w for w, _ in walls[tree, 1])
-            w2 = med(w for w, _ in walls[tree, 2])
-            serial = med((w - t) / w for w, t in walls[tree, 2])
-            print(f"  [{tree}] --workers 1 {w1:.2f} s, --workers 2 {w2:.2f} s: speed-up "
-                  f"{w1 / w2:.2f}x; driver's serial share of the 2-worker run (outside the "
-                  f"shard tasks) {serial:.0%}")
+            for w in counts:
+                wall = med(x for x, _ in walls[tree, w])
+                serial = med((x - t) / x for x, t in walls[tree, w])
+                how = (f"--scheduler (a LocalCluster of {w} processes started beforehand)"
+                       if w == args.cluster else f"--workers {w}")
+                print(f"  [{tree}] {how}: {wall:.2f} s, speed-up {w1 / wall:.2f}x, serial "
+                      f"share {serial:.0%} (runs {', '.join(f'{x:.2f}' for x, _ in walls[tree, w])})")
         print(f"load average at end {os.getloadavg()[0]:.1f}")
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from pipelines.artifacts import ArtifactError, ArtifactStore
 from pipelines.config import ConfigError, load_config
-from pipelines.execution import Execution, shared_clients
+from pipelines.execution import Execution, preload_task_modules, shared_clients
 from pipelines.stages import STAGES
 from pipelines.stages.base import RunContext, StageError
 from womd_curation import storage
@@ -207,6 +207,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         from pipelines.ranks import RankGate
 
         gate = RankGate.join(ctx.section("train"))
+    preload_task_modules([f"pipelines.stages.{name}" for name in stages])
     with shared_clients():  # one Dask cluster for the whole chain
         for name in stages:
             def work(name: str = name) -> list:

@@ -96,6 +96,7 @@ def _new_client(execution: Execution) -> Iterator[Any]:
         with client:
             yield client
         return
+    _use_start_method()
     # One thread per process: the tasks are CPU-bound Python, so processes give parallelism.
     # Worker logs are silenced below CRITICAL: a failing task's exception is re-raised here
     # and reported as one line, so the workers' own "Compute Failed" tracebacks are noise.
@@ -105,6 +106,82 @@ def _new_client(execution: Execution) -> Iterator[Any]:
                       dashboard_address=":0", silence_logs=logging.CRITICAL) as cluster, \
             Client(cluster) as client:
         yield client
+
+
+_METHOD_KEY = "distributed.worker.multiprocessing-method"
+_preload: set[str] = set()
+
+
+def preload_task_modules(modules: Sequence[str]) -> None:
+    """Name the modules whose tasks the local workers will run: a forkserver (see
+    `start_local_workers`) imports them once, before forking the workers."""
+    _preload.update(modules)
+
+
+def _start_method() -> str:
+    """How the default LocalCluster starts its worker processes: the method the user gave
+    Dask (``distributed.worker.multiprocessing-method``, e.g. by its environment variable) is
+    kept; else ``forkserver`` where the platform has it, else Dask's ``spawn``."""
+    import multiprocessing
+
+    import dask
+    import distributed  # noqa: F401  (its configuration defaults)
+
+    configured = dask.config.get(_METHOD_KEY)
+    if configured != "spawn" or "DASK_DISTRIBUTED__WORKER__MULTIPROCESSING_METHOD" in os.environ:
+        return configured
+    return "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+
+
+def start_local_workers(execution: Execution, tasks: int) -> None:
+    """Begin what a LocalCluster for `tasks` tasks needs before it is asked for, so that it
+    overlaps the driver's own work (e.g. hashing the inputs): the forkserver, a clean process
+    that imports the task modules once and from which each worker is forked (ready in ~0.1 s,
+    instead of 1-2 s of imports of its own on a spawned process). Plain fork is not used: it
+    would copy the driver's threads' state (Dask's event loop, polars' and BLAS's pools).
+    Nothing happens where the tasks run in this process or on a given scheduler."""
+    if not (runs_in_process(execution, tasks) or execution.scheduler) \
+            and _start_method() == "forkserver":
+        _ensure_forkserver()
+
+
+def _ensure_forkserver() -> None:
+    """Start the forkserver with the task modules as its preload (no-op where it runs)."""
+    import multiprocessing.forkserver
+
+    import dask
+    import distributed.utils
+
+    multiprocessing.get_context("forkserver").set_forkserver_preload(
+        ["distributed", *sorted(_preload)])
+    # What Dask sets before it spawns a worker, one BLAS / OpenMP thread per worker: the
+    # forkserver's imports must see it, since the workers inherit the server's environment.
+    # Not its MALLOC_TRIM_THRESHOLD_: returning freed memory to the system at once doubled
+    # the time of curate's tasks here (each record's arrays are mapped and unmapped again).
+    env = {k: str(v) for k, v in dask.config.get("distributed.nanny.pre-spawn-environ").items()
+           if k != "MALLOC_TRIM_THRESHOLD_"}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        multiprocessing.forkserver.ensure_running()  # returns at once; the server imports
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k)
+            else:
+                os.environ[k] = v
+    # Dask would otherwise import its own preload list (pandas among it) into this process.
+    if hasattr(distributed.utils, "_forkserver_preload_set"):
+        distributed.utils._forkserver_preload_set = True
+
+
+def _use_start_method() -> None:
+    import dask
+
+    method = _start_method()
+    if method == "forkserver":
+        _ensure_forkserver()
+    dask.config.set({_METHOD_KEY: method})  # kept: a worker restarted later starts the same way
 
 
 class Progress:

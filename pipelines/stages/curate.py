@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 
 from pipelines.artifacts import ArtifactWriter, Manifest
 from pipelines.config import ConfigError
-from pipelines.execution import input_hasher, run_tasks
+from pipelines.execution import input_hasher, run_tasks, start_local_workers
 from pipelines.stages.base import RunContext, StageError, build_artifact
 from womd_curation import storage
 from womd_curation.curation import CurationConfig, curate_scenario
@@ -154,6 +154,7 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     config = ctx.section(STAGE)
     check_config(config)
     root, tasks = plan_tasks(ctx.input, ctx.split)
+    start_local_workers(ctx.execution, len(tasks))  # beside the hashing below
     shards = ctx.store.describe_inputs([t.path for t in tasks], base=root, hasher=input_hasher(
         ctx.execution, remote=isinstance(root, str)))
     by_path = {s["path"]: s for s in shards}

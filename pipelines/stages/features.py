@@ -36,7 +36,7 @@ from features.summary import sample_summary
 from pipelines.artifacts import ArtifactWriter, Manifest
 from pipelines.card import card_data, write_card
 from pipelines.config import ConfigError
-from pipelines.execution import Assembly, run_tasks
+from pipelines.execution import Assembly, run_tasks, start_local_workers
 from pipelines.stages import curate
 from pipelines.stages.curate import REFERENCE_KEY, ipc_bytes, read_ipc, reference_path_records
 from pipelines.stages.base import RunContext, StageError, build_artifact
@@ -276,6 +276,7 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     report = pl.read_parquet(ctx.store.path(curate.STAGE, upstream.fingerprint)
                              / curate.REPORT_FILE)
     tasks = plan_tasks(report, input_root)
+    start_local_workers(ctx.execution, len(tasks))
     for t in tasks:
         if not storage.is_url(t.path) and not Path(t.path).is_file():  # URLs: the task says
             raise StageError(f"{t.path}: shard of {upstream.ref} not found "

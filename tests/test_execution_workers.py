@@ -1,0 +1,36 @@
+"""The default LocalCluster's worker processes: forked from a forkserver that imported the
+stages' task modules once, with one BLAS / OpenMP thread each and the C library's own malloc
+settings; a start method the user gave Dask is kept."""
+
+from __future__ import annotations
+
+import dask
+import distributed  # noqa: F401  (its configuration defaults, before any dask.config.set)
+
+from pipelines.execution import (Execution, _start_method, dask_client, preload_task_modules,
+                                 start_local_workers)
+
+
+def test_a_start_method_the_user_configured_is_kept():
+    with dask.config.set({"distributed.worker.multiprocessing-method": "fork"}):
+        assert _start_method() == "fork"
+
+
+def test_local_workers_come_from_a_forkserver_with_the_task_modules_imported():
+    import multiprocessing.forkserver
+
+    def probe():
+        import os
+        import sys
+
+        return (os.getppid(), "pipelines.stages.features" in sys.modules,
+                os.environ.get("OMP_NUM_THREADS"), os.environ.get("OPENBLAS_NUM_THREADS"))
+
+    preload_task_modules(["pipelines.stages.features"])
+    execution = Execution(workers=2)
+    start_local_workers(execution, tasks=8)
+    with dask_client(execution) as client:
+        seen = list(client.run(probe).values())
+    server = multiprocessing.forkserver._forkserver._forkserver_pid
+    assert len(seen) == 2
+    assert all(s == (server, True, "1", "1") for s in seen), seen
