@@ -207,7 +207,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         from pipelines.ranks import RankGate
 
         gate = RankGate.join(ctx.section("train"))
-    preload_task_modules([f"pipelines.stages.{name}" for name in stages])
+    preload_task_modules([module for name in stages for module in getattr(
+        STAGES[name], "WORKER_MODULES", (f"pipelines.stages.{name}",))])
     with shared_clients():  # one Dask cluster for the whole chain
         for name in stages:
             def work(name: str = name) -> list:

@@ -3,6 +3,8 @@ latent min/max, the trajectory codec, and the latent-space analysis (table + fig
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import polars as pl
 
@@ -13,10 +15,13 @@ from latent.fit import fit_latent_range, fit_pca_stream
 from latent.isotropic import IsotropicStats
 from latent.pca import PCAConfig
 from pipelines.artifacts import ArtifactWriter, Manifest
+from pipelines.execution import map_tasks
 from pipelines.stages import samples, stats
 from pipelines.stages.base import RunContext, StageError, build_artifact
 
 STAGE = "pca"
+# What its Dask tasks import (the local workers' forkserver imports it beforehand).
+WORKER_MODULES = ("pipelines.stages.pca", "latent.figures")
 SCHEMA_VERSION = 1
 CODEC_DIR = "codec"
 ANALYSIS_FILE = "analysis.parquet"
@@ -31,8 +36,6 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     fit_split = stats_manifest.config["fit_split"]
 
     def build(writer: ArtifactWriter) -> dict:
-        from latent.figures import plot_latent_anatomy, plot_reconstruction  # matplotlib: slow
-
         iso = IsotropicStats.load_json(ctx.store.path(stats.STAGE, stats_manifest.fingerprint)
                                        / stats.STATS_FILE)
         group = samples.fit_split(ctx.store, features, fit_split)
@@ -49,6 +52,7 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
                   "variance_kept": basis.cumulative_explained_variance_ratio(basis.n_components)}
         ks = [k for k in DEFAULT_KS if k <= basis.n_features]
         tables, skipped = [], []
+        figures: list[tuple[str, tuple]] = []  # (file name, arguments)
         for split in samples.splits(ctx.store, features):
             split_group = samples.open_split(ctx.store, features, split)
             if not _has_complete_future(split_group, chunk):
@@ -71,17 +75,38 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
                 counts[f"{split}_mean_error_m"] = at_k.mean_error_m
                 counts[f"{split}_max_error_m"] = at_k.max_error_m
             if split == fit_split:
-                plot_reconstruction(records, writer.out_dir / "reconstruction.png",
-                                    mark_k=basis.n_components)
+                figures = [("reconstruction.png", (records, basis.n_components))]
         pl.concat(tables).write_parquet(writer.out_dir / ANALYSIS_FILE)
         if skipped:
             counts["analysis_skipped_splits"] = skipped
         future = group["future"][: min(group["future"].shape[0], 4096)]
         valid = group["future_valid"][: future.shape[0]]
-        plot_latent_anatomy(codec, future, writer.out_dir / "latent_anatomy.png", valid)
+        figures.append(("latent_anatomy.png", (codec, future, valid)))
+        # The two figures (~1 s of matplotlib each) are drawn side by side where workers run.
+        for (name, _), png in zip(figures, map_tasks("pca-figures", render_figure, figures,
+                                                     ctx.execution)):
+            (writer.out_dir / name).write_bytes(png)
         return counts
 
     return build_artifact(ctx, STAGE, SCHEMA_VERSION, config, inputs, build)
+
+
+def render_figure(figure: tuple[str, tuple]) -> bytes:
+    """One figure of the artifact, (file name, arguments) -> its PNG bytes (a Dask task)."""
+    import tempfile
+
+    from latent.figures import plot_latent_anatomy, plot_reconstruction  # matplotlib: slow
+
+    name, args = figure
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / name
+        if name == "reconstruction.png":
+            records, mark_k = args
+            plot_reconstruction(records, path, mark_k=mark_k)
+        else:
+            codec, future, valid = args
+            plot_latent_anatomy(codec, future, path, valid)
+        return path.read_bytes()
 
 
 def _has_complete_future(group, rows: int) -> bool:
