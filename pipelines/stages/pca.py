@@ -15,7 +15,7 @@ from latent.fit import fit_latent_range, fit_pca_stream
 from latent.isotropic import IsotropicStats
 from latent.pca import PCAConfig
 from pipelines.artifacts import ArtifactWriter, Manifest
-from pipelines.execution import map_tasks
+from pipelines.execution import Execution, map_tasks
 from pipelines.stages import samples, stats
 from pipelines.stages.base import RunContext, StageError, build_artifact
 
@@ -82,9 +82,12 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
         future = group["future"][: min(group["future"].shape[0], 4096)]
         valid = group["future_valid"][: future.shape[0]]
         figures.append(("latent_anatomy.png", (codec, future, valid)))
-        # The two figures (~1 s of matplotlib each) are drawn side by side where workers run.
+        # The two figures (~1 s of matplotlib each) are drawn side by side where local
+        # workers run (their forkserver imported matplotlib); with --scheduler here, where a
+        # worker's first matplotlib import would cost what drawing saves.
+        where = Execution(workers=1) if ctx.execution.scheduler else ctx.execution
         for (name, _), png in zip(figures, map_tasks("pca-figures", render_figure, figures,
-                                                     ctx.execution)):
+                                                     where)):
             (writer.out_dir / name).write_bytes(png)
         return counts
 
