@@ -96,15 +96,22 @@ def _new_client(execution: Execution) -> Iterator[Any]:
         with client:
             yield client
         return
-    _use_start_method()
+    import dask
+
+    method = _start_method()
+    env = _forkserver_env() if method == "forkserver" else None
     # One thread per process: the tasks are CPU-bound Python, so processes give parallelism.
     # Worker logs are silenced below CRITICAL: a failing task's exception is re-raised here
     # and reported as one line, so the workers' own "Compute Failed" tracebacks are noise.
     # The scheduler's HTTP server takes any free port (":0"; None would still try 8787 and
     # warn over four lines whenever another cluster, e.g. a second run, holds it).
-    with LocalCluster(n_workers=execution.num_workers(), threads_per_worker=1, processes=True,
-                      dashboard_address=":0", silence_logs=logging.CRITICAL) as cluster, \
-            Client(cluster) as client:
+    # The start method is set for the workers' start only, not for other clusters of this
+    # process (a worker restarted later is spawned).
+    with dask.config.set({_METHOD_KEY: method}):
+        cluster = LocalCluster(n_workers=execution.num_workers(), threads_per_worker=1,
+                               processes=True, dashboard_address=":0",
+                               silence_logs=logging.CRITICAL, env=env)
+    with cluster, Client(cluster) as client:
         yield client
 
 
@@ -175,13 +182,15 @@ def _ensure_forkserver() -> None:
         distributed.utils._forkserver_preload_set = True
 
 
-def _use_start_method() -> None:
+def _forkserver_env() -> dict[str, str]:
+    """Start the forkserver where it is not running; the environment to give the workers
+    forked from it: this process's now (credentials, paths set since the server started), as
+    a spawned worker would inherit it, less what Dask sets for its workers itself."""
     import dask
 
-    method = _start_method()
-    if method == "forkserver":
-        _ensure_forkserver()
-    dask.config.set({_METHOD_KEY: method})  # kept: a worker restarted later starts the same way
+    _ensure_forkserver()
+    own = {*dask.config.get("distributed.nanny.pre-spawn-environ"), "PYTHONHASHSEED"}
+    return {k: v for k, v in os.environ.items() if k not in own}
 
 
 class Progress:

@@ -34,3 +34,18 @@ def test_local_workers_come_from_a_forkserver_with_the_task_modules_imported():
     server = multiprocessing.forkserver._forkserver._forkserver_pid
     assert len(seen) == 2
     assert all(s == (server, True, "1", "1") for s in seen), seen
+
+
+def test_local_workers_see_the_environment_of_when_the_cluster_starts(monkeypatch):
+    """Set after the forkserver started (as credentials often are): the workers still see
+    it, as spawned ones would."""
+    def probe():
+        import os
+
+        return os.environ.get("EV_TEST_LATE_SETTING")
+
+    execution = Execution(workers=2)
+    start_local_workers(execution, tasks=8)
+    monkeypatch.setenv("EV_TEST_LATE_SETTING", "set late")
+    with dask_client(execution) as client:
+        assert set(client.run(probe).values()) == {"set late"}
