@@ -229,30 +229,33 @@ def main() -> None:
         # Synthetic scenes: PCA cannot fit copies of one scenario (rank 1).
         synth = work / "synth"
         make_shards(synth, "synthetic", args.per_shard, args.shards)
-        counts = (1, 2) + ((args.cluster,) if args.cluster else ())
-        walls = {(t, w): [] for t in trees for w in counts}
+        # (label, --workers N, or the processes of a cluster started beforehand for
+        # --scheduler)
+        setups = [(f"--workers {w}", w, False) for w in (1, 2)]
+        if args.cluster:
+            setups.append((f"--scheduler (a LocalCluster of {args.cluster} processes started "
+                           f"beforehand)", args.cluster, True))
+        walls = {(t, label): [] for t in trees for label, _, _ in setups}
         for r in range(args.repeats):
             for i, tree in enumerate(trees):
-                for w in counts:
-                    if w == args.cluster:  # --scheduler: a cluster started beforehand
+                for j, (label, w, external) in enumerate(setups):
+                    art = work / f"d{i}-{j}-{r}"
+                    if external:
                         with scheduler_of(tree, w) as address:
-                            walls[tree, w].append(run_data(
-                                tree, synth, work / f"d{i}-s{w}-{r}", [], w, address))
+                            walls[tree, label].append(run_data(tree, synth, art, [], w, address))
                     else:
-                        walls[tree, w].append(run_data(tree, synth, work / f"d{i}-{w}-{r}", [],
-                                                       w))
+                        walls[tree, label].append(run_data(tree, synth, art, [], w))
         print(f"\nrun data, {args.shards} shards of {args.per_shard} synthetic real-size "
               f"records (ego = sdc); target >= 1.8x at 2 workers. Serial share: the part of "
               f"the wall time outside the shard tasks")
         for tree in trees:
-            w1 = med(w for w, _ in walls[tree, 1])
-            for w in counts:
-                wall = med(x for x, _ in walls[tree, w])
-                serial = med((x - t) / x for x, t in walls[tree, w])
-                how = (f"--scheduler (a LocalCluster of {w} processes started beforehand)"
-                       if w == args.cluster else f"--workers {w}")
-                print(f"  [{tree}] {how}: {wall:.2f} s, speed-up {w1 / wall:.2f}x, serial "
-                      f"share {serial:.0%} (runs {', '.join(f'{x:.2f}' for x, _ in walls[tree, w])})")
+            w1 = med(x for x, _ in walls[tree, setups[0][0]])
+            for label, _, _ in setups:
+                runs = walls[tree, label]
+                wall = med(x for x, _ in runs)
+                serial = med((x - t) / x for x, t in runs)
+                print(f"  [{tree}] {label}: {wall:.2f} s, speed-up {w1 / wall:.2f}x, serial "
+                      f"share {serial:.0%} (runs {', '.join(f'{x:.2f}' for x, _ in runs)})")
         print(f"load average at end {os.getloadavg()[0]:.1f}")
 
 

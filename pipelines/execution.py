@@ -99,7 +99,10 @@ def _new_client(execution: Execution) -> Iterator[Any]:
     import dask
 
     method = _start_method()
-    env = _forkserver_env() if method == "forkserver" else None
+    env = None
+    if method == "forkserver":
+        _ensure_forkserver()
+        env = _worker_env()
     # One thread per process: the tasks are CPU-bound Python, so processes give parallelism.
     # Worker logs are silenced below CRITICAL: a failing task's exception is re-raised here
     # and reported as one line, so the workers' own "Compute Failed" tracebacks are noise.
@@ -146,7 +149,9 @@ def start_local_workers(execution: Execution, tasks: int) -> None:
     that imports the task modules once and from which each worker is forked (ready in ~0.1 s,
     instead of 1-2 s of imports of its own on a spawned process). Plain fork is not used: it
     would copy the driver's threads' state (Dask's event loop, polars' and BLAS's pools).
-    Nothing happens where the tasks run in this process or on a given scheduler."""
+    The workers' environment is the driver's when the cluster starts (`_worker_env`); their
+    `sys.path` is the driver's when the forkserver started. Nothing happens where the tasks
+    run in this process or on a given scheduler."""
     if not (runs_in_process(execution, tasks) or execution.scheduler) \
             and _start_method() == "forkserver":
         _ensure_forkserver()
@@ -182,13 +187,12 @@ def _ensure_forkserver() -> None:
         distributed.utils._forkserver_preload_set = True
 
 
-def _forkserver_env() -> dict[str, str]:
-    """Start the forkserver where it is not running; the environment to give the workers
-    forked from it: this process's now (credentials, paths set since the server started), as
-    a spawned worker would inherit it, less what Dask sets for its workers itself."""
+def _worker_env() -> dict[str, str]:
+    """The environment of workers forked from the forkserver: this process's now (credentials,
+    paths set since the server started), as a spawned worker would inherit it, less what
+    Dask sets for its workers itself."""
     import dask
 
-    _ensure_forkserver()
     own = {*dask.config.get("distributed.nanny.pre-spawn-environ"), "PYTHONHASHSEED"}
     return {k: v for k, v in os.environ.items() if k not in own}
 

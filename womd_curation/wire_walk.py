@@ -292,10 +292,10 @@ def walk(buf, with_map, fill, sc, stamps, tracks, st64, st32, st8, ttp, ooi, fea
                     kb = buf[key_at]
                     run = kend - key_at == 1 and (t == 0 or (t == 1 and m != STOP_SIGN))
                     # The layout as a plan: per field its offset, key, key and value
-                    # length (po, pt, pk, pv); per output
-                    # value (dst: 0-2 st64, 3-8 st32, 9 st8, 10-12 pts) the offset of its
-                    # bytes, -1 where the layout has none (the default, 0). A later field
-                    # of the same number overwrites an earlier one: the last one wins.
+                    # length (po, pt, pk, pv); per output value (dst: 0-2 st64, 3-8 st32,
+                    # 9 st8, 10-12 pts) the offset of its bytes, -1 where the layout has
+                    # none (the default, 0). A later field of the same number overwrites an
+                    # earlier one: the last one wins.
                     pn = lay[t, slot, 1] if run else -1
                     plen = lay[t, slot, 0]
                     for k in range(13):
