@@ -1,6 +1,6 @@
 """Planar geometry shared by the safety metrics (`models.safety`), the guidance costs
-(`models.guidance`) and the closed-loop simulator: pure torch, ego frame, metres, seconds,
-radians, 10 Hz. Everything broadcasts over leading axes unless a docstring names them.
+(`models.guidance`) and the closed-loop simulator: torch (the road-edge search compiled with
+numba, :mod:`models._edge_jit`), ego frame, metres, seconds, radians, 10 Hz. Everything broadcasts over leading axes unless a docstring names them.
 
 - boxes: :func:`boxes_overlap` (separating-axis test), :func:`box_signed_distance`,
   :func:`box_corners`;
@@ -223,40 +223,10 @@ def _projection(p: Tensor, seg_a: Tensor, seg_e: Tensor, eps: float = 0.0
     return rel, t, (_dot(off, off) + eps).sqrt()
 
 
-def _pair_distance(p: Tensor, seg_a: Tensor, seg_e: Tensor, seg_ok: Tensor) -> Tensor:
-    """Distance (...) of points p (..., 2) to their polylines' own valid segments (extended
-    segments (..., P + 1, 2) as in :func:`_pair_signed`); inf without one."""
-    _, _, d = _projection(p, seg_a, seg_e)
-    return torch.where(seg_ok, d, torch.inf)[..., 1:-1].amin(dim=-1)
-
-
-def _pair_signed(p: Tensor, seg_a: Tensor, seg_e: Tensor, seg_ok: Tensor, convex: Tensor
-                 ) -> tuple[Tensor, Tensor, Tensor]:
-    """(signed distance (n,), its segment (n,), its sign (n,)) of points p (n, 2) to their
-    polylines' own segments, given the extended segments seg_a, seg_e (n, P + 1, 2) (start,
-    end - start; 0 and P are the neighbours), their validity (n, P + 1) and the vertices'
-    convexity (n, P); inf where the polyline has no valid own segment. The segment indexes
-    the extended ones (1..P - 1). The sign is only taken at the nearest segment."""
-    rel, t, dist = _projection(p, seg_a, seg_e)
-    d = torch.where(seg_ok[:, 1:-1], dist[:, 1:-1], torch.inf)
-    k = d.argmin(dim=-1, keepdim=True)                               # (n, 1), own segment
-    ext = torch.cat([k, k + 1, k + 2], dim=1)                        # prev, own, next
-    n = torch.sign(cross(rel.gather(1, ext[..., None].expand(-1, -1, 2)),
-                         seg_e.gather(1, ext[..., None].expand(-1, -1, 2))))  # (n, 3)
-    prev, own, nxt = n.unbind(dim=1)
-    cvx = convex.gather(1, torch.cat([k, k + 1], dim=1))             # at the start, the end
-    ok = seg_ok.gather(1, ext)
-    before = torch.where(cvx[:, 0], torch.maximum(own, prev), torch.minimum(own, prev))
-    after = torch.where(cvx[:, 1], torch.maximum(own, nxt), torch.minimum(own, nxt))
-    tt = t.gather(1, k + 1)[:, 0]
-    sign = torch.where((tt < 0) & ok[:, 0], before, torch.where((tt > 1) & ok[:, 2], after, own))
-    return sign * d.gather(1, k)[:, 0], k[:, 0] + 1, sign
-
-
 def edge_signed_distance(points: Tensor, lines: Tensor, valid: Tensor,
                          before: tuple[Tensor, Tensor] | None = None,
-                         after: tuple[Tensor, Tensor] | None = None, eps: float = 0.0,
-                         max_elements: int = 2 ** 21) -> Tensor:
+                         after: tuple[Tensor, Tensor] | None = None, eps: float = 0.0
+                         ) -> Tensor:
     """Signed distance (B, Q) of points (B, Q, 2) to the nearest oriented polyline (road
     edges: the road on their left), the field's off-road definition (the Waymo sim-agents
     metric's distance to road edges, re-implemented): positive off-road (starboard).
@@ -269,16 +239,15 @@ def edge_signed_distance(points: Tensor, lines: Tensor, valid: Tensor,
             polyline's first one / after its last (its continuation on a longer or closed
             polyline), so that its end vertices are judged like inner ones.
         eps: m^2 under the distances' square roots (a finite gradient at 0).
-        max_elements: bound on the (scene, point, polyline) pairs screened at once.
 
     Per polyline: the distance to its nearest segment, signed by
     sign(cross(point - start, end - start)); where the point projects before a segment's
     start (after its end) and the segment before (after) it is valid, the sign is the
     larger of the two segments' signs at a convex (left-turning) vertex, the smaller
     otherwise. The polyline with the smallest |distance| wins (ties: the larger value).
-    NaN where no polyline has a valid segment. Differentiable in the points (the signs are
-    piecewise constant): the search runs without gradient, and only the winning segment's
-    distance is taken with it.
+    NaN where no polyline has a valid segment (or the point is not finite). Differentiable in
+    the points (the signs are piecewise constant): the search (compiled, on the CPU) runs
+    without gradient, and only the winning segment's distance is taken with it.
     """
     lines = lines.to(points.dtype)
     before = None if before is None else (before[0].to(points.dtype), before[1])
@@ -287,8 +256,7 @@ def edge_signed_distance(points: Tensor, lines: Tensor, valid: Tensor,
     seg_a, seg_e = pts[:, :, :-1], pts[:, :, 1:] - pts[:, :, :-1]           # (B, L, P+1, 2)
     seg_ok = ok[:, :, :-1] & ok[:, :, 1:] & (_dot(seg_e, seg_e) > 1e-12)
     with torch.no_grad():
-        flat, line, seg, sign = _nearest_signed_segments(points.detach(), lines, valid,
-                                                         seg_a, seg_e, seg_ok, max_elements)
+        flat, line, seg, sign = _nearest_signed_segments(points, pts, seg_a, seg_e, seg_ok)
     out = torch.full((points.shape[0] * points.shape[1],), torch.nan, dtype=points.dtype,
                      device=points.device)
     if flat.numel():
@@ -299,58 +267,21 @@ def edge_signed_distance(points: Tensor, lines: Tensor, valid: Tensor,
     return out.view(points.shape[:2])
 
 
-def _nearest_signed_segments(points: Tensor, lines: Tensor, valid: Tensor, seg_a: Tensor,
-                             seg_e: Tensor, seg_ok: Tensor, max_elements: int
-                             ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _nearest_signed_segments(points: Tensor, pts: Tensor, seg_a: Tensor, seg_e: Tensor,
+                             seg_ok: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """For :func:`edge_signed_distance`, without gradient: (point (n,) as b * Q + q, its
     winning polyline (n,), extended segment (n,) and sign (n,)) for every point (B, Q, 2)
-    that has a polyline with a valid segment."""
+    that has a polyline with a valid segment (the compiled search, :mod:`models._edge_jit`)."""
+    from models._edge_jit import nearest_signed_segments
+
     convex = cross(seg_e[:, :, :-1], seg_e[:, :, 1:]) > 0                  # (B, L, P)
-    own_ok = seg_ok[:, :, 1:-1]
-    used = torch.zeros_like(valid)
-    used[:, :, :-1] |= own_ok
-    used[:, :, 1:] |= own_ok
-    big = torch.finfo(lines.dtype).max / 4
-    lo = torch.where(used[..., None], lines, big).amin(dim=2)
-    hi = torch.where(used[..., None], lines, -big).amax(dim=2)
-    centre = torch.where(own_ok.any(-1)[..., None], 0.5 * (lo + hi), 0.0)   # (B, L, 2)
-    radius = torch.where(used, torch.linalg.vector_norm(lines - centre[:, :, None], dim=-1),
-                         0.0).amax(dim=-1)
-    has = own_ok.any(-1)                                                   # (B, L)
-    q_len, l_len = points.shape[1], lines.shape[1]
-    step = max(1, max_elements // max(1, q_len * l_len))
-    parts = []
-    for s0 in range(0, points.shape[0], step):
-        sl = slice(s0, s0 + step)
-        dc = torch.where(has[sl, None], torch.cdist(points[sl], centre[sl]), torch.inf)
-        # an upper bound: the distance to the polyline whose centre is nearest
-        first = dc.argmin(-1)                                              # (b, Q)
-        bi = torch.arange(first.shape[0], device=first.device)[:, None].expand_as(first)
-        ub = _pair_distance(points[sl], seg_a[sl][bi, first], seg_e[sl][bi, first],
-                            seg_ok[sl][bi, first])                         # (b, Q)
-        cand = (dc - radius[sl, None] <= ub[..., None]) & has[sl, None]
-        b, q, line = cand.nonzero(as_tuple=True)
-        b = b + s0
-        if b.numel():
-            val, seg, sign = _pair_signed(points[b, q], seg_a[b, line], seg_e[b, line],
-                                          seg_ok[b, line], convex[b, line])
-            parts.append((b * q_len + q, line, val, seg, sign))
-    if not parts:
-        empty = torch.zeros(0, dtype=torch.long, device=points.device)
-        return empty, empty, empty, points.new_zeros(0)
-    flat, line, val, seg, sign = (torch.cat(x) for x in zip(*parts))
-    # the nearest polyline wins; among equally near ones, the larger signed distance
-    n = points.shape[0] * q_len
-    best = torch.full((n,), torch.inf, dtype=val.dtype, device=val.device)
-    best = best.scatter_reduce(0, flat, val.abs(), reduce="amin")
-    win = torch.where(val.abs() == best[flat], val, -torch.inf)
-    top = torch.full((n,), -torch.inf, dtype=val.dtype, device=val.device)
-    top = top.scatter_reduce(0, flat, win, reduce="amax")
-    chosen = (win == top[flat]) & torch.isfinite(win)
-    owner = torch.full((n,), -1, dtype=torch.long, device=val.device)
-    owner[flat[chosen]] = torch.nonzero(chosen)[:, 0]
-    pick = owner[owner >= 0]
-    return flat[pick], line[pick], seg[pick], sign[pick]
+    arrays = [np.ascontiguousarray(x.detach().cpu().numpy())
+              for x in (points, pts, seg_a, seg_e, seg_ok, convex)]
+    consts = np.array([0.0, 1.0, 1e-12], dtype=arrays[0].dtype)
+    line, seg, sign = (torch.from_numpy(x).to(points.device).flatten()
+                       for x in nearest_signed_segments(*arrays, consts))
+    flat = (line >= 0).nonzero()[:, 0]
+    return flat, line[flat], seg[flat], sign[flat]
 
 
 def inside_convex(points: Tensor, hull: Tensor) -> Tensor:

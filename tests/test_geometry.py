@@ -221,24 +221,63 @@ def test_invalid_points_are_ignored_and_no_edge_is_nan():
     assert math.isnan(_sd([(0.0, 0.0)], lines, valid)[0])
 
 
-def test_signed_distance_matches_brute_force_in_chunks_and_has_a_gradient():
-    torch.manual_seed(0)
-    lines = torch.cumsum(torch.randn(3, 20, 6, 2, dtype=F64), dim=2) * 3.0
-    valid = torch.rand(3, 20, 6) < 0.9
-    points = torch.randn(3, 50, 2, dtype=F64) * 6.0
+def _random_edges(seed: int, dtype=F64):
+    g = torch.Generator().manual_seed(seed)
+    lines = torch.cumsum(torch.randn(3, 20, 6, 2, generator=g, dtype=dtype), dim=2) * 3.0
+    valid = torch.rand(3, 20, 6, generator=g) < 0.9
+    # runs of nearby points (as along plans) and scattered ones
+    runs = torch.cumsum(torch.randn(3, 40, 2, generator=g, dtype=dtype), dim=1) * 0.7
+    points = torch.cat([runs, torch.randn(3, 40, 2, generator=g, dtype=dtype) * 6.0], dim=1)
+    return points, lines, valid
+
+
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+def test_signed_distance_is_the_nearest_polyline_in_any_point_order_and_has_a_gradient(dtype):
+    """The search (pruned, each point starting from the previous one's winner) gives each
+    polyline alone's answer of smallest |distance|, whatever the order of the points."""
+    points, lines, valid = _random_edges(0, dtype)
     whole = edge_signed_distance(points, lines, valid)
-    chunked = edge_signed_distance(points, lines, valid, max_elements=1)
-    torch.testing.assert_close(whole, chunked)
     for b in range(3):                                      # each polyline alone, brute force
         alone = torch.stack([edge_signed_distance(points[b:b + 1], lines[b:b + 1, i:i + 1],
                                                   valid[b:b + 1, i:i + 1])[0]
-                             for i in range(20)], dim=-1)                  # (50, 20)
+                             for i in range(20)], dim=-1)                  # (80, 20)
         alone = torch.where(alone.isnan(), torch.inf, alone)
         pick = alone.abs().argmin(dim=-1, keepdim=True)
-        torch.testing.assert_close(whole[b], alone.gather(1, pick)[:, 0])
-    p = points[:1, :5].clone().requires_grad_(True)
-    torch.autograd.gradcheck(lambda x: edge_signed_distance(x, lines[:1], valid[:1], eps=1e-12),
-                             (p,))
+        assert torch.equal(whole[b], alone.gather(1, pick)[:, 0])
+    order = torch.randperm(points.shape[1], generator=torch.Generator().manual_seed(1))
+    assert torch.equal(edge_signed_distance(points[:, order], lines, valid), whole[:, order])
+    p = points[:1, :5].to(F64).clone().requires_grad_(True)
+    torch.autograd.gradcheck(
+        lambda x: edge_signed_distance(x, lines[:1].to(F64), valid[:1], eps=1e-12), (p,))
+
+
+def test_a_point_on_a_straight_pieces_axis_beyond_its_end_finds_that_piece():
+    """There the piece's bounding circle touches the point (its lower bound equals the
+    distance), so a bound computed without slack for rounding can drop the nearest piece:
+    the previous torch search measured the next one instead (a float32 plan in a store)."""
+    end = torch.tensor([46.95846, -2.8567142])
+    step = torch.tensor([0.1110878, -0.0023298])
+    piece = end + torch.arange(10.0)[:, None] * step
+    far = torch.tensor([[38.3222, -12.5204]]) + torch.arange(10.0)[:, None] * torch.tensor(
+        [[0.96, 1.08]])
+    lines = torch.stack([far, piece])[None]                                # (1, 2, 10, 2)
+    clutter = far[None, None] + 40.0 + torch.arange(30.0)[None, :, None, None]
+    lines = torch.cat([lines, clutter], dim=1)
+    valid = torch.ones(lines.shape[:3], dtype=torch.bool)
+    unit = step / step.norm()
+    points = piece[-1] + torch.linspace(1.0, 9.0, 33)[:, None] * unit     # on the axis
+    got = edge_signed_distance(points[None], lines, valid)[0]
+    want = torch.linalg.vector_norm(points - piece[-1], dim=-1)
+    torch.testing.assert_close(got.abs(), want, rtol=1e-5, atol=1e-5)
+
+
+def test_a_point_that_is_not_finite_has_no_distance():
+    points, lines, valid = _random_edges(2)
+    points[0, 3] = torch.nan
+    points[1, 7, 0] = torch.inf
+    got = edge_signed_distance(points, lines, valid)
+    assert got[0, 3].isnan() and got[1, 7].isnan()
+    assert torch.isfinite(got).sum() == got.numel() - 2
 
 
 def test_box_corners():
