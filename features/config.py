@@ -60,7 +60,7 @@ class FeatureConfig:
     agent_box_side_m: float = 30.0
     num_map_polylines: int = 64
     points_per_polyline: int = 10
-    map_feature_types: tuple[str, ...] = ("lane",)
+    map_feature_types: tuple[str, ...] = ("lane", "road_edge")
     map_polyline_max_length_m: float = 20.0
     parked_rule: str = "causal"
     parked_speed_mps: float = 0.5

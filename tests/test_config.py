@@ -19,7 +19,7 @@ PAPER = {
                "require_valid_at_current": True},
     "features": {"num_agents": 16, "agent_box_ahead_m": 80.0, "agent_box_behind_m": 15.0,
                  "agent_box_side_m": 30.0, "num_map_polylines": 64, "points_per_polyline": 10,
-                 "map_feature_types": ["lane"], "map_polyline_max_length_m": 20.0,
+                 "map_feature_types": ["lane", "road_edge"], "map_polyline_max_length_m": 20.0,
                  "parked_rule": "causal", "parked_speed_mps": 0.5, "parked_lane_offset_m": 1.5,
                  "parked_misalign_rad": 0.5236,
                  "goal_route_offsets_s": [1.0, 2.0, 3.0, 4.0, 5.0],

@@ -111,8 +111,10 @@ def test_kinds_selection_and_type_code():
     feats = [(LANE, 1, lane_points(0, 0, 10, 0)),
              (FeatureKind.ROAD_LINE, 7, lane_points(0, 2, 10, 2)),
              (FeatureKind.ROAD_EDGE, 1, lane_points(0, -4, 10, -4))]
-    lanes_only = valid_map(sample(feats))
+    lanes_only = valid_map(sample(feats, map_feature_types=("lane",)))     # the paper's map
     assert lanes_only.shape[0] == 1 and (lanes_only[..., C["type_code"]] == 1).all()
+    default = valid_map(sample(feats))                                       # lanes, road edges
+    np.testing.assert_array_equal(default[:, 0, C["is_road_edge"]], [0, 1])
     allk = valid_map(sample(feats, map_feature_types=("lane", "road_line", "road_edge")))
     assert allk.shape[0] == 3
     kinds = allk[:, 0, C["is_lane"]:C["is_driveway"] + 1]

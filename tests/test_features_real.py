@@ -34,10 +34,10 @@ def ego_pose(scenario, e):
     return float(t.x[e, c]), float(t.y[e, c]), float(t.wrapped_heading()[e, c])
 
 
-def lane_segments_world(scenario):
+def segments_world(scenario, kind=FeatureKind.LANE):
     mf = scenario.map_features
     a, b = [], []
-    for f in mf.indices_of(FeatureKind.LANE):
+    for f in mf.indices_of(kind):
         p = mf.points_of(f)[:, :2]
         a.append(p[:-1])
         b.append(p[1:])
@@ -114,11 +114,14 @@ def test_positions_rotate_back_to_world(scenario, samples, e):
     np.testing.assert_array_equal(
         ag[:, A["is_parked"]], parked_flags(t, match, cur, CFG, map_features=scenario.map_features))
 
-    # Map points lie on the world's lane centerlines.
+    # Map points lie on the world's lane centerlines or road edges, as their kind says.
     mv = smp["map_valid"]
-    pts = world_from_ego(smp["map"][mv, :, :2], x0, y0, h0).reshape(-1, 2)
-    a, b = lane_segments_world(scenario)
-    assert dist_to_segments(pts, a, b).max() < 1e-4
+    for kind, channel in ((FeatureKind.LANE, 4), (FeatureKind.ROAD_EDGE, 6)):
+        of_kind = mv & (smp["map"][:, 0, channel] == 1)
+        assert of_kind.any()
+        pts = world_from_ego(smp["map"][of_kind, :, :2], x0, y0, h0).reshape(-1, 2)
+        a, b = segments_world(scenario, kind)
+        assert dist_to_segments(pts, a, b).max() < 1e-4
 
 
 @pytest.mark.parametrize("e", EGOS)
@@ -151,11 +154,13 @@ def test_map_polylines_even_sorted(samples, e):
     mv = smp["map_valid"]
     assert mv.all()  # 199 lanes: more than 64 pieces
     m = smp["map"]
-    # Evenly resampled: equal spacing along each polyline (lanes are ~0.5 m-sampled,
-    # so chords match arc steps closely), at most max_length / (K - 1).
+    # Evenly resampled: equal spacing along each lane (lanes are ~0.5 m-sampled, so chords
+    # match arc steps closely), at most max_length / (K - 1) on every polyline.
+    # Road edges are drawn coarser, with corners, where chords are shorter than the arc.
     step = np.linalg.norm(np.diff(m[:, :, :2], axis=1), axis=-1)
-    mean = step.mean(1, keepdims=True)
-    assert (np.abs(step - mean) <= 0.02 * mean + 2e-3).all()
+    lanes = m[:, 0, 4] == 1
+    mean = step[lanes].mean(1, keepdims=True)
+    assert (np.abs(step[lanes] - mean) <= 0.02 * mean + 2e-3).all()
     assert step.max() <= CFG.map_polyline_max_length_m / (CFG.points_per_polyline - 1) + 1e-3
     # Directions are unit vectors along the polyline.
     np.testing.assert_allclose(np.hypot(m[..., 2], m[..., 3]), 1.0, atol=1e-5)
@@ -167,8 +172,10 @@ def test_map_polylines_even_sorted(samples, e):
     half = CFG.map_polyline_max_length_m / (CFG.points_per_polyline - 1) / 2
     suffix_min = np.minimum.accumulate(r[::-1])[::-1]
     assert (r <= suffix_min + half + 1e-4).all()
-    # Lanes only, with the kind channel set.
-    assert (m[..., 4] == 1).all() and (m[..., 5:11] == 0).all()
+    # Lanes and road edges (the default map), each with its kind channel set.
+    kinds = m[:, 0, 4:11]
+    np.testing.assert_array_equal(kinds.sum(1), 1)
+    assert kinds[:, 0].any() and kinds[:, 2].any() and not kinds[:, [1, 3, 4, 5, 6]].any()
 
 
 def test_signal_channel_matches_current_step(scenario):
