@@ -29,6 +29,8 @@ from numba import njit
 
 # bounding circles are grown by these (float64), far above the rounding of any distance
 _SLACK_REL, _SLACK_M = 1.0 + 1e-5, 1e-4
+# winners of this many previous points are tried first (a box's corners meet different edges)
+_RECENT = 4
 
 
 @njit(cache=True)
@@ -88,6 +90,19 @@ def _nearest_circle(px, py, centre, b, lines) -> int:
         if dx * dx + dy * dy < nearest:
             best, nearest = line, dx * dx + dy * dy
     return best
+
+
+@njit(cache=True, inline="always")
+def _remember(recent, line) -> None:
+    """Put `line` first in recent (newest first), each line once."""
+    last = len(recent) - 1
+    for i in range(len(recent)):
+        if recent[i] == line:
+            last = i
+            break
+    for i in range(last, 0, -1):
+        recent[i] = recent[i - 1]
+    recent[0] = line
 
 
 @njit(cache=True, inline="always")
@@ -158,21 +173,25 @@ def nearest_signed_segments(points, pts, seg_a, seg_e, seg_ok, convex, consts):
     out_line = np.full((n_b, n_q), -1, dtype=np.int64)
     out_seg = np.zeros((n_b, n_q), dtype=np.int64)
     out_sign = np.zeros((n_b, n_q), dtype=points.dtype)
+    recent = np.full(_RECENT, -1, dtype=np.int64)   # the last points' winners, newest first
+    tried = np.full(seg_ok.shape[1], -1, dtype=np.int64)   # the point a line was tried for
     for b in range(n_b):
         lines = np.nonzero(has[b])[0]
-        start = -1        # the previous point's winner: points come in runs along plans
+        recent[:] = -1
+        tried[:] = -1
         for q in range(n_q):
             px, py = points[b, q, 0], points[b, q, 1]
             if len(lines) == 0 or not (np.isfinite(px) and np.isfinite(py)):
                 continue
-            if start < 0:
-                start = _nearest_circle(px, py, centre, b, lines)
-            val, seg, sign = _polyline(px, py, seg_a, seg_e, seg_ok, convex, mid, half, b,
-                                       start, np.inf, zero, one, tiny)
-            best_abs, best_val, best_line, best_seg, best_sign = abs(val), val, start, seg, sign
-            for line in lines:
-                if line == start:
+            if recent[0] < 0:
+                recent[0] = _nearest_circle(px, py, centre, b, lines)
+            best_abs, best_val, best_line, best_seg, best_sign = np.inf, -np.inf, -1, -1, zero
+            for i in range(len(lines) + _RECENT):
+                # first the recent winners (a tight bound early), then every other line
+                line = recent[i] if i < _RECENT else lines[i - _RECENT]
+                if line < 0 or tried[line] == q:
                     continue
+                tried[line] = q
                 limit = best_abs * _SLACK_REL + _SLACK_M
                 if _beyond(px, py, centre[b, line, 0], centre[b, line, 1], radius[b, line],
                            limit):
@@ -185,6 +204,7 @@ def nearest_signed_segments(points, pts, seg_a, seg_e, seg_ok, convex, consts):
                 if a < best_abs or (a == best_abs and (val > best_val or (
                         val == best_val and line > best_line))):
                     best_abs, best_val, best_line, best_seg, best_sign = a, val, line, seg, sign
-            start = best_line
+            if best_line != recent[0]:
+                _remember(recent, best_line)
             out_line[b, q], out_seg[b, q], out_sign[b, q] = best_line, best_seg, best_sign
     return out_line, out_seg, out_sign
