@@ -16,8 +16,9 @@ multiply-add). Two things differ:
   dropped the nearest polyline for a point on the axis of a straight piece beyond its end
   (the circle then touches the point): it measured a farther one, or none (NaN).
 
-Points are searched in their order, each starting from the previous point's winner (points
-come in runs along plans), which only changes how soon the others are skipped, not the answer.
+Points are searched in their order, each trying first the winners of the last `_RECENT`
+points (points come in runs along plans, and a box's corners meet different edges), which
+only changes how soon the others are skipped, not the answer.
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """Planar geometry shared by the safety metrics (`models.safety`), the guidance costs
 (`models.guidance`) and the closed-loop simulator: torch (the road-edge search compiled with
-numba, :mod:`models._edge_jit`), ego frame, metres, seconds, radians, 10 Hz. Everything broadcasts over leading axes unless a docstring names them.
+numba, :mod:`models._edge_jit`), ego frame, metres, seconds, radians, 10 Hz. Everything
+broadcasts over leading axes unless a docstring names them.
 
 - boxes: :func:`boxes_overlap` (separating-axis test), :func:`box_signed_distance`,
   :func:`box_corners`;
