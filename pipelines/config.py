@@ -108,6 +108,8 @@ CONSTRAINTS: dict[str, dict[str, Any]] = {
     "simulate.max_samples": {"min": 0},
     "simulate.planners": {"choices": ("log_replay", "constant_velocity", "bc_mlp", "diffusion",
                                       "diffusion_guided"), "min_len": 1},
+    "simulate.safety_stop": {"choices": ("constant_velocity", "bc_mlp", "diffusion",
+                                         "diffusion_guided")},
     "simulate.select": {"choices": ("cost", "medoid"), "min_len": 1},
     "simulate.agents": {"choices": ("log", "idm"), "min_len": 1},
     "simulate.replan_every": {"min": 1, "max": 80},

@@ -53,8 +53,12 @@ def test_simulate_writes_rollouts_metrics_and_tables(trained, capsys):
     assert {"metrics.parquet", "rollouts.parquet", "tables.md", "summary.json"} <= set(m["files"])
     metrics = pl.read_parquet(d / "metrics.parquet")
     runs = metrics["run"].unique().to_list()
-    # 2 agent modes x (expert, CV, BC, diffusion x 2 rules, guided) + the R = 20 sweep x 2
-    assert len(runs) == 14 and metrics.height == 14 * 6
+    # 2 agent modes x (expert, CV, BC, diffusion x 2 rules, guided) + BC, diffusion and
+    # guided with the safety stop (non-reactive) + the R = 20 sweep x 2
+    assert len(runs) == 17 and metrics.height == 17 * 6
+    stopped = metrics.filter(pl.col("safety_stop"))
+    assert sorted(stopped["planner"].unique()) == ["bc_mlp", "diffusion", "diffusion_guided"]
+    assert (stopped["agents"] == "log").all() and stopped["run"].str.ends_with("|stop").all()
     assert m["counts"]["samples"] == 6
     # a sample whose logged ego is invalid at some step: the expert has no plan there, and
     # its rollouts (one per agents mode) carry the reason instead of metrics
@@ -82,6 +86,7 @@ def test_simulate_writes_rollouts_metrics_and_tables(trained, capsys):
     tables = (d / "tables.md").read_text()
     assert "non-reactive agents (log replay)" in tables and "reactive agents (IDM)" in tables
     assert "### Replan period, non-reactive agents (log replay)" in tables
+    assert "| diffusion guided (cost) + safety stop |" in tables
     summary = json.loads((d / "summary.json").read_text())
     assert set(summary["seconds"]) >= {"features", "planning", "dynamics"}
     capsys.readouterr()
@@ -116,6 +121,7 @@ def test_simulate_resumes_from_the_shards_already_done(trained, tmp_path, monkey
 @pytest.mark.parametrize("override, said", [
     ("simulate.split=testing", "testing split has no future"),
     ("simulate.planners=[\"teleport\"]", "simulate.planners"),
+    ("simulate.safety_stop=[\"log_replay\"]", "simulate.safety_stop"),
     ("simulate.models=evaluate@abc", "simulate.models"),
 ])
 def test_bad_settings_are_one_line_errors(trained, capsys, override, said):

@@ -68,7 +68,8 @@ def main_runs(metrics: pl.DataFrame, config: Mapping[str, Any]) -> pl.DataFrame:
 def run_labels(rows: pl.DataFrame) -> dict[str, str]:
     """{run key: label} in the order the runs first appear."""
     first = rows.unique("run", maintain_order=True)
-    return {r["run"]: SimRun(r["planner"], r["select"], r["agents"], r["replan_every"]).label
+    return {r["run"]: SimRun(r["planner"], r["select"], r["agents"], r["replan_every"],
+                             bool(r.get("safety_stop", False))).label
             for r in first.iter_rows(named=True)}
 
 

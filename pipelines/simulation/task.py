@@ -74,6 +74,11 @@ def _load(path: str) -> tuple[Any, Any]:
 
 
 def _planner(run: SimRun, models: Models, features: FeatureConfig) -> planners.PlanFn:
+    plan = _plan_fn(run, models, features)
+    return planners.with_safety_stop(plan, planners.SafetyStop()) if run.stop else plan
+
+
+def _plan_fn(run: SimRun, models: Models, features: FeatureConfig) -> planners.PlanFn:
     if run.planner == "log_replay":
         return planners.log_replay
     if run.planner == "constant_velocity":
@@ -179,7 +184,8 @@ def _ids(task: SimTask, run: SimRun, rows: np.ndarray) -> dict[str, Any]:
             "scenario_id": np.asarray(task.scenario_id)[rows].astype(str),
             "run": np.full(n, run.key), "planner": np.full(n, run.planner),
             "select": np.full(n, run.select), "agents": np.full(n, run.agents),
-            "replan_every": np.full(n, run.replan_every, np.int64)}
+            "replan_every": np.full(n, run.replan_every, np.int64),
+            "safety_stop": np.full(n, run.stop)}
 
 
 def _metric_columns(task: SimTask, run: SimRun, rows: np.ndarray, status: list[str],

@@ -44,6 +44,7 @@ from pipelines.stages.curate import read_ipc
 from sim.agents import IDMConfig
 from sim.dynamics import BicycleLimits
 from sim.metrics import ClosedLoopConfig
+from sim.planners import SafetyStop
 from sim.tracker import TrackerConfig
 from womd_curation import storage
 
@@ -117,7 +118,8 @@ def setup(ctx: RunContext) -> Setup:
     config["guidance"] = asdict(guidance)
     # the simulator's own settings are fingerprinted too: a changed gain is a new artifact
     config["simulator"] = {"tracker": asdict(TrackerConfig()), "limits": asdict(BicycleLimits()),
-                           "idm": asdict(IDMConfig()), "metrics": asdict(ClosedLoopConfig())}
+                           "idm": asdict(IDMConfig()), "metrics": asdict(ClosedLoopConfig()),
+                           "safety_stop": asdict(SafetyStop())}
     inputs = {latents_stage.STAGE: latents.fingerprint,
               samples.FEATURES_STAGE: features.fingerprint,
               **{f"{train.STAGE}.{v}": m.fingerprint for v, m in models.items()}}
@@ -174,7 +176,7 @@ def _assemble(writer: ArtifactWriter, keys: list[str], config: dict,
         for part, s in writer.read_partial_json(f"{k}.seconds").items():
             seconds[part] = seconds.get(part, 0.0) + s
     ids = {"sample_id", "sample_index", "scenario_id", "run", "planner", "select", "agents",
-           "replan_every", "status"}
+           "replan_every", "safety_stop", "status"}
     ran = pl.col("status") == "ok"
     metrics = metrics.with_columns(  # a rollout that did not run has its reason, no numbers
         *[pl.when(ran).then(pl.col(c)).otherwise(None).alias(c)
