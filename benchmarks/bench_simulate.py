@@ -3,6 +3,7 @@ building planner inputs, planning, moving the ego and agents, and scoring.
 
     python benchmarks/bench_simulate.py --artifacts demo_out/artifacts --set train.preset=demo
     python benchmarks/bench_simulate.py --artifacts ART --samples 32 --repeats 3 --agents idm
+    python benchmarks/bench_simulate.py --artifacts ART --safety-stop   # with the safety stop
 
 The store must hold the data chain and the models `pipelines run simulate` would use (the
 same lookup: `--set` overrides as on the command line). The first `--samples` samples of
@@ -49,6 +50,8 @@ def main() -> int:
     p.add_argument("--replan-every", type=int, default=10, help="steps between replans")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per planner")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--safety-stop", action="store_true",
+                   help="the planners with the safety stop (sim.planners.with_safety_stop)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     config = load_config(None, [*args.set, f"simulate.split={args.split}",
@@ -57,8 +60,8 @@ def main() -> int:
     task = s.tasks[0]
     planners = [x for x in args.planners.split(",") if x]
     rule = s.config["select"][0]
-    runs = [SimRun(x, rule if x in DIFFUSION else "-", args.agents, args.replan_every)
-            for x in planners]
+    runs = [SimRun(x, rule if x in DIFFUSION else "-", args.agents, args.replan_every,
+                   stop=args.safety_stop and x != "log_replay") for x in planners]
     timings: dict[str, list[tuple[float, dict[str, float]]]] = {r.planner: [] for r in runs}
     print(f"# {len(task.sample_index)} scenes of {task.shard}, agents {args.agents}, "
           f"R = {args.replan_every}, K = {s.models.k}, DDIM N = {s.models.num_steps}, "
