@@ -127,3 +127,24 @@ def test_the_expert_drives_the_real_scenes_as_logged(real):
     assert m["progress"][full].min() > 0.98
     assert np.median(m["ade"][full]) < 0.1
     assert m["offroad"].sum() <= 1
+
+
+def test_the_safety_stop_leaves_real_logged_driving_as_it_drove(real):
+    """Logged driving meets no agent, so the safety stop should seldom brake it: on the 22
+    real egos it does at 3 of 176 replans, and the rollouts score as the expert's."""
+    worlds, start = real
+    replans: list[bool] = []
+
+    def expert_with_stop(samples, replan):
+        plans, stopped = planners.safety_stop(samples, planners.log_replay(samples, replan))
+        replans.extend(stopped.tolist())
+        return plans
+
+    out = simulate(worlds, start, expert_with_stop)
+    full = start["future_valid"].all(-1)
+    m = _score(out, start)
+    assert len(replans) == 8 * 22 and sum(replans) <= 0.05 * len(replans)
+    assert not m["collision"].any()
+    assert m["progress"][full].min() > 0.98
+    assert np.median(m["ade"][full]) < 0.1
+    assert m["offroad"].sum() <= 1
