@@ -11,8 +11,9 @@ execute one, chosen without the logged future (:data:`SELECTION_RULES`):
 - ``medoid``: the plan of smallest mean distance to the other K - 1 (the mode of the draw).
 
 :func:`with_safety_stop` wraps any planner in a **safety stop** (:class:`SafetyStop`): where
-the plan it returns brings the ego's box into contact with an agent ahead, extrapolated at
-constant velocity from the replan step (what the costs assume), within `horizon_s`, the plan
+the plan it returns brings the ego's box into contact with an agent ahead that it follows or
+that stands, extrapolated at constant velocity from the replan step (what the costs assume),
+within `horizon_s`, the plan
 keeps its path but is re-timed to brake at a constant deceleration to a stop `buffer_m`
 before its last point short of the contact (at most `max_decel`; never faster along the path
 than the plan). It reads only the planner's own input (the agents' current states).
@@ -20,6 +21,7 @@ than the plan). It reads only the planner's own input (the agents' current state
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 
@@ -115,12 +117,19 @@ class SafetyStop:
         horizon_s: contacts predicted within this time after the replan trigger a stop.
         buffer_m: the stop is this far (along the path) before the point of contact.
         max_decel: the largest deceleration of the re-timed plan, m/s^2 (the bicycle's).
+        lead_deg: only agents heading within this angle of the ego's direction of travel at
+            the contact (a vehicle it follows) count, or
+        standing_speed: agents slower than this (m/s), whatever their heading: an agent
+            crossing the plan at speed is left to the planner (its constant-velocity
+            future crosses the path of many a plan whose logged one does not).
         ego_length_m, ego_width_m: the ego's box (the guidance costs' defaults).
     """
 
     horizon_s: float = 3.0
     buffer_m: float = 2.0
     max_decel: float = 6.0
+    lead_deg: float = 45.0
+    standing_speed: float = 1.0
     ego_length_m: float = 4.8
     ego_width_m: float = 2.0
 
@@ -131,11 +140,14 @@ class SafetyStop:
 
 
 def first_contact(plans: np.ndarray, agents: np.ndarray, agents_valid: np.ndarray,
-                  steps: int, size: tuple[float, float] = (4.8, 2.0)) -> np.ndarray:
+                  steps: int, config: SafetyStop = SafetyStop()) -> np.ndarray:
     """(B,) the first step index (0 = +0.1 s) within `steps` at which the ego's box on plans
     (B, T, 2) (heading: its direction of travel) overlaps the box of a valid agent (agents
-    (B, A, 11) at the current step, moved at constant velocity, yaw held) whose centre is
-    ahead of the ego's at their first contact; `steps` where none does."""
+    (B, A, 11) at the current step, moved at constant velocity, yaw held) that, at their
+    first contact, is ahead of the ego (its centre) and heads within `config.lead_deg` of
+    the ego's direction or is slower than `config.standing_speed`; `steps` where none
+    does."""
+    size = (config.ego_length_m, config.ego_width_m)
     p = torch.as_tensor(plans[:, :steps], dtype=torch.float64)          # (B, S, 2)
     ag = torch.as_tensor(agents, dtype=torch.float64)
     direction = step_direction(p)
@@ -153,8 +165,13 @@ def first_contact(plans: np.ndarray, agents: np.ndarray, agents_valid: np.ndarra
     at = first.clamp(max=p.shape[1] - 1)
     rel = xy.gather(2, at[..., None, None].expand(-1, -1, 1, 2))[:, :, 0] \
         - p.gather(1, at[..., None].expand(-1, -1, 2))
-    along = (rel * direction.gather(1, at[..., None].expand(-1, -1, 2))).sum(-1)
-    return torch.where(along > 0, first, steps).amin(-1).numpy()
+    towards = direction.gather(1, at[..., None].expand(-1, -1, 2))          # (B, A, 2)
+    along = (rel * towards).sum(-1)
+    turn = yaw[..., 0] - torch.atan2(towards[..., 1], towards[..., 0])
+    lead = torch.cos(turn) >= math.cos(math.radians(config.lead_deg))
+    standing = torch.linalg.vector_norm(ag[..., [_AGENT["vx"], _AGENT["vy"]]], dim=-1) \
+        < config.standing_speed
+    return torch.where((along > 0) & (lead | standing), first, steps).amin(-1).numpy()
 
 
 def stop_before(plan: np.ndarray, speed: float, stop_m: float, max_decel: float
@@ -177,8 +194,7 @@ def safety_stop(samples: Mapping[str, np.ndarray], plans: np.ndarray,
     ahead within the horizon re-timed to stop `buffer_m` before its last point short of the
     contact (the module docstring); the others unchanged."""
     steps = min(int(round(config.horizon_s / STEP_S)), plans.shape[1])
-    size = (config.ego_length_m, config.ego_width_m)
-    contact = first_contact(plans, samples["agents"], samples["agents_valid"], steps, size)
+    contact = first_contact(plans, samples["agents"], samples["agents_valid"], steps, config)
     speed = np.linalg.norm(samples["ego_history"][:, -1, _EGO_V].astype(np.float64), axis=-1)
     out = plans.astype(np.float64, copy=True)
     stopped = contact < steps

@@ -16,12 +16,14 @@ T = np.arange(1, 81) * 0.1
 
 def _scene(agents: list[tuple[float, float, float, float]], speed: float = 10.0) -> dict:
     """One scene: the ego at the origin driving +x at `speed`; agents (x, y, vx, vy) of
-    4.5 x 2 m, yaw along +x."""
+    4.5 x 2 m, yaw along their velocity (+x when standing)."""
     a = np.zeros((1, 16, len(AGENT_CHANNELS)), np.float32)
     valid = np.zeros((1, 16), bool)
     for i, (x, y, vx, vy) in enumerate(agents):
         a[0, i, [AGENT_CHANNELS.index(c) for c in ("x", "y", "vx", "vy")]] = x, y, vx, vy
-        a[0, i, AGENT_CHANNELS.index("cos_yaw")] = 1.0
+        yaw = np.arctan2(vy, vx) if vx or vy else 0.0
+        a[0, i, AGENT_CHANNELS.index("cos_yaw")] = np.cos(yaw)
+        a[0, i, AGENT_CHANNELS.index("sin_yaw")] = np.sin(yaw)
         a[0, i, AGENT_CHANNELS.index("length")] = 4.5
         a[0, i, AGENT_CHANNELS.index("width")] = 2.0
         valid[0, i] = True
@@ -67,6 +69,7 @@ def test_a_plan_into_a_stopped_car_stops_short_of_it():
     (-12.0, 0.0, 15.0, 0.0),    # behind and faster: braking would not help
     (25.0, 3.7, 0.0, 0.0),      # stopped in the next lane
     (15.0, 0.0, 10.0, 0.0),     # ahead at the ego's own speed
+    (20.0, 14.0, 0.0, -8.0),    # crossing the plan at speed: left to the planner
 ])
 def test_plans_that_meet_no_agent_ahead_are_kept(agent):
     plan = _straight()
@@ -92,3 +95,17 @@ def test_with_safety_stop_wraps_a_planner():
     assert out[0, -1, 0] == pytest.approx(20.0, abs=1e-9)
     with pytest.raises(ValueError, match="safety stop"):
         SafetyStop(horizon_s=0.0)
+
+
+def test_standing_agents_at_any_angle_and_slower_leads_stop_the_ego():
+    plan = _straight()
+    crossing = _scene([(20.0, 14.0, 0.0, -8.0)])
+    assert safety_stop(crossing, plan, SafetyStop(lead_deg=180.0))[1].tolist() == [True]
+    across = _scene([(25.0, 0.0, 0.0, 0.0)])
+    yaw = np.pi / 2                                     # a car standing across the lane
+    across["agents"][0, 0, AGENT_CHANNELS.index("cos_yaw")] = np.cos(yaw)
+    across["agents"][0, 0, AGENT_CHANNELS.index("sin_yaw")] = np.sin(yaw)
+    assert safety_stop(across, plan)[1].tolist() == [True]
+    slower = _scene([(12.0, 0.5, 3.0 * np.cos(0.5), 3.0 * np.sin(0.5))])  # 29 deg, 3 m/s
+    out, stopped = safety_stop(slower, plan)
+    assert stopped.tolist() == [True] and out[0, -1, 0] < 12.0
