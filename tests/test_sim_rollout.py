@@ -131,7 +131,8 @@ def test_the_expert_drives_the_real_scenes_as_logged(real):
 
 def test_the_safety_stop_leaves_real_logged_driving_as_it_drove(real):
     """Logged driving meets no agent, so the safety stop should seldom brake it: on the 22
-    real egos it does at 3 of 176 replans, and the rollouts score as the expert's."""
+    real egos it brakes at none of the 176 replans (3 before it left crossing agents to
+    the planner), and the rollouts score as the expert's."""
     worlds, start = real
     replans: list[bool] = []
 
