@@ -12,7 +12,8 @@ only what a planner knows at the current step (the scene batch of `models.inputs
     offroad     the ego's box (its direction of travel, the config's length and width)
                 against the road edges of the scene's map (the safety metric's rule and
                 function, ``models.geometry.edge_signed_distance``): sum over the corners and
-                every 4th step of relu(signed distance + margin)^2 * dt; a scene whose map
+                every `offroad_stride`-th step (8th) of relu(signed distance + margin)^2 *
+                dt; a scene whose map
                 holds no road edge (the lanes-only map of the paper's features config) uses
                 the lane rule instead, which ``offroad_rule = "lane"`` picks for every scene:
                 the distance of each waypoint to the nearest drivable lane centreline
@@ -45,8 +46,8 @@ evaluation-only ``eval_*`` arrays (not in the scene batch; tested).
 
 To keep the compute bounded, collision checks every 4th step (0.4 s) against the
 `max_agents` agents nearest each scene's plans (only the penetrating steps are
-differentiated) and off-road every 8th waypoint (0.8 s) against the segments beside its
-nearest centreline point.
+differentiated) and off-road every `offroad_stride`-th step (8th, 0.8 s; the lane rule
+against the segments beside its nearest centreline point).
 """
 
 from __future__ import annotations
@@ -124,6 +125,7 @@ class GuidanceConfig:
     max_agents: int = 4
     half_lane_width_m: float = 1.5
     offroad_rule: str = "road_edge"
+    offroad_stride: int = 8
     offroad_margin_m: float = 0.3
     route_tolerance_m: float = 0.5
     comfort_limits: ComfortLimits = ComfortLimits()
@@ -132,6 +134,8 @@ class GuidanceConfig:
     def __post_init__(self) -> None:
         if self.offroad_rule not in OFFROAD_RULES:
             raise ValueError(f"offroad_rule: one of {OFFROAD_RULES}, got {self.offroad_rule!r}")
+        if self.offroad_stride < 1:
+            raise ValueError(f"offroad_stride: >= 1, got {self.offroad_stride}")
 
     def scaled(self, scale: float) -> GuidanceConfig:
         return replace(self, scale=scale)
@@ -152,9 +156,10 @@ class GuidanceConfig:
                                                self.collision_margin_m, self.max_agents),
             "offroad": lambda: (
                 EdgeOffroadCost(scene, self.ego_length_m, self.ego_width_m,
-                                self.offroad_margin_m, self.half_lane_width_m)
+                                self.offroad_margin_m, self.half_lane_width_m,
+                                self.offroad_stride)
                 if self.offroad_rule == "road_edge"
-                else OffroadCost(scene, self.half_lane_width_m)),
+                else OffroadCost(scene, self.half_lane_width_m, self.offroad_stride)),
             "route": lambda: RouteCost(scene, goal_indices, self.route_tolerance_m),
             "comfort": lambda: ComfortCost(scene, self.comfort_limits),
         }
@@ -168,6 +173,12 @@ def total_cost(terms: Terms, plans: Tensor) -> Tensor:
     return sum((w * cost(plans) for cost, w in terms), torch.zeros(plans.shape[:2],
                                                                    dtype=plans.dtype,
                                                                    device=plans.device))
+
+
+def _square_norm(v: Tensor) -> Tensor:
+    """|v|^2 (...) of 2-d vectors v (..., 2): the same values as v.square().sum(-1), several
+    times faster (a reduction over a last axis of 2 is slow in torch)."""
+    return v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1]
 
 
 def _times(steps: int, like: Tensor) -> Tensor:
@@ -205,7 +216,7 @@ class CollisionCost:
     def _nearest(self, plans: Tensor) -> Tensor:
         """Indices (B, M) of the agents that come nearest any of the scene's plans (at every
         other checked step)."""
-        d = (plans[:, :, ::2, None] - self.pos[:, None, ::2]).square().sum(-1)  # (B, K, T', A)
+        d = _square_norm(plans[:, :, ::2, None] - self.pos[:, None, ::2])  # (B, K, T', A)
         d = d.amin(dim=(1, 2)).masked_fill(~self.valid, _BIG)
         return d.topk(min(self.max_agents, d.shape[1]), dim=1, largest=False).indices
 
@@ -236,7 +247,7 @@ class CollisionCost:
             # a disc can only reach a box whose circumcircle comes within its reach
             reach = (self.offsets.abs().max() + self.radius + self.margin
                      + half.norm(dim=-1) + 1e-3)                          # (B, M)
-            gap = (plans[:, :, :, None] - pos[:, None]).square().sum(-1)  # (B, K, T', M)
+            gap = _square_norm(plans[:, :, :, None] - pos[:, None])       # (B, K, T', M)
             near = (gap < reach[:, None, None].square()) & valid[:, None, None]
             bi, ki, ti, mi = near.nonzero(as_tuple=True)
             pen = self._penetration(plans[bi, ki, ti], direction[bi, ki, ti], pos[bi, ti, mi],
@@ -301,9 +312,9 @@ def kinematics(plans: Tensor, history: Tensor, history_valid: Tensor
     acc = vel.diff(dim=2) / DT                                            # (B, K, T, 2)
     jerk = acc.diff(dim=2) / DT                                           # (B, K, T-1, 2)
     u = step_direction(plans, steps=steps[:, :, 1:])
-    lon = (acc * u).sum(-1)
+    lon = acc[..., 0] * u[..., 0] + acc[..., 1] * u[..., 1]
     lat = acc[..., 1] * u[..., 0] - acc[..., 0] * u[..., 1]
-    return lon, lat, (jerk.square().sum(-1) + 1e-12).sqrt()
+    return lon, lat, (_square_norm(jerk) + 1e-12).sqrt()
 
 
 class ComfortCost:

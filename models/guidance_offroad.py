@@ -132,7 +132,7 @@ class EdgeOffroadCost:
 
     Road edges: valid map polylines of the road-edge kind, the road on their left. The box
     (`length_m` x `width_m`, centred on the waypoint, along :func:`step_direction`) is
-    judged at every `stride`-th step (0.4 s by default): sum over its corners of
+    judged at every `stride`-th step (0.8 s by default): sum over its corners of
     relu(signed distance + margin)^2 * (stride dt), where the stored map covers the corner:
     the box centre inside the bounding box of the map's points grown by half the box's
     diagonal, and the corner's distance from the ego plus its distance to the edge below
@@ -141,7 +141,7 @@ class EdgeOffroadCost:
 
     def __init__(self, scene: Mapping[str, Tensor], length_m: float = 4.8,
                  width_m: float = 2.0, margin_m: float = 0.3, half_lane_width_m: float = 1.5,
-                 stride: int = 4) -> None:
+                 stride: int = 8) -> None:
         m = scene["map"]                                                  # (B, P, Q, 17)
         edge = scene["map_valid"] & (m[..., 0, _MAP_IS_EDGE] > 0.5)       # (B, P)
         has_edge = edge.any(dim=1)                                        # (B,)
@@ -154,7 +154,7 @@ class EdgeOffroadCost:
         self.valid = edge[..., None].expand(-1, -1, m.shape[2])
         self.before, self.after = chained_ends(self.lines, edge)
         self.lanes = (OffroadCost({key: value[self.laned] for key, value in scene.items()},
-                                  half_lane_width_m) if len(self.laned) else None)
+                                  half_lane_width_m, stride) if len(self.laned) else None)
         self.extent = map_extent(sub)
         self.size = torch.tensor([length_m, width_m], dtype=m.dtype, device=m.device)
         self.margin, self.stride = margin_m, stride

@@ -96,6 +96,7 @@ CONSTRAINTS: dict[str, dict[str, Any]] = {
     "evaluate.guidance_route": {"min": 0.0},
     "evaluate.guidance_comfort": {"min": 0.0},
     "evaluate.guidance_half_lane_width_m": {"above": 0.0},
+    "evaluate.guidance_offroad_stride": {"min": 1, "max": 80},
     "evaluate.guidance_step_size": {"min": 0.0},
     "evaluate.guidance_inner_steps": {"min": 1},
     "evaluate.guidance_active_fraction": {"min": 0.0, "max": 1.0},

@@ -44,6 +44,7 @@ PAPER = {
                  "guidance_mixes": ["all", "no_oracle"], "guidance_chosen": 4.0,
                  "guidance_collision": 1.0, "guidance_offroad": 1.0, "guidance_route": 0.25,
                  "guidance_comfort": 0.01, "guidance_half_lane_width_m": 1.5,
+                 "guidance_offroad_stride": 8,
                  "guidance_step_size": 0.005, "guidance_inner_steps": 1,
                  "guidance_active_fraction": 0.1, "guidance_max_step_m": 3.0, "seed": 0,
                  "batch_scenes": 64, "max_samples": 0, "fanout_scenes": 3, "selection": ""},

@@ -28,10 +28,11 @@ def test_demo_runs_every_stage_and_summarises(tmp_path, capsys):
     for figure in ("fanout.png", "sampler_sweep.png", "error_by_maneuver.png", "loss_curve.png"):
         assert figure in out
     closed = [x for x in out.splitlines() if x.startswith("simulate  ")]
-    assert len(closed) == 1 and " heldout samples closed loop, 16 runs" in closed[0]
+    assert len(closed) == 1 and " heldout samples closed loop, 19 runs" in closed[0]
     assert "| planner | collision or off-road | progress | log ADE (m) | composite | " \
            "open-loop minADE, K = 20 (m) |" in out
     assert "| log replay |" in out and "| diffusion guided (cost) |" in out
+    assert "| diffusion guided (cost) + safety stop |" in out
     assert "rollouts.png" in out and "rollout.gif" in out
     # a second run is all cache hits
     assert main(["demo", "--out", str(tmp_path), "--scenarios", "48", "--steps", "30", "--workers", "1"]) == 0

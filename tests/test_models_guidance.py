@@ -189,15 +189,15 @@ ROAD = [_edge(120.0, -10.0, 3.5), _edge(-10.0, 120.0, -3.5)]   # a 7 m road, on 
 
 def test_edge_offroad_value_and_gradient_beyond_a_road_edge():
     """The 4.8 x 2 m box 2.8 m left of the centre of a 7 m road: its left corners 0.3 m
-    beyond the edge, (0.3 + 0.3 margin)^2 each at each 4th step; on the centre, 0."""
+    beyond the edge, (0.3 + 0.3 margin)^2 each at each 8th step; on the centre, 0."""
     scene = _scene(edges=ROAD)
     cost = EdgeOffroadCost(scene, 4.8, 2.0, margin_m=0.3)
     assert float(cost(_straight(8.0))) == 0.0
     off = _straight(8.0, y=2.8)
-    assert float(cost(off)) == pytest.approx(20 * 2 * 0.6 ** 2 * 4 * DT, rel=1e-9)
+    assert float(cost(off)) == pytest.approx(10 * 2 * 0.6 ** 2 * 8 * DT, rel=1e-9)
     g = _grad(cost, off)
-    assert (g[0, 0, 3::4, 1] > 0).all() and float(g[0, 0, :, 0].abs().max()) < 1e-9
-    torch.testing.assert_close(g[0, 0, 3::4, 1], torch.full((20,), 2 * 2 * 0.6 * 4 * DT,
+    assert (g[0, 0, 7::8, 1] > 0).all() and float(g[0, 0, :, 0].abs().max()) < 1e-9
+    torch.testing.assert_close(g[0, 0, 7::8, 1], torch.full((10,), 2 * 2 * 0.6 * 8 * DT,
                                                             dtype=F64))
     torch.autograd.gradcheck(lambda p: cost(p), (off + 0.013).requires_grad_(True))
     # beyond the mapped area (past the edges' end at x = 120 m) nothing is judged

@@ -256,7 +256,8 @@ def test_a_store_with_a_simulate_artifact_gets_the_closed_loop_section(chain, tm
                          .read_text())
     table = section.split('id="sim-0"', 1)[1].split("</table>", 1)[0]
     rows = [summary["runs"][k] for k in summary["experiments"]["main"]]
-    assert table.count("<tr>") == 1 + len(rows) == 7                 # header + every planner
+    # header + every planner (6) + BC-MLP, diffusion and guided with the safety stop (3)
+    assert table.count("<tr>") == 1 + len(rows) == 10
     for row in rows:
         cells = table.split(f"<td>{row['label']}</td>", 1)[1].split("</tr>", 1)[0]
         assert f">{fmt(row['progress'])}<" in cells and f">{fmt(row['score'])}<" in cells

@@ -86,6 +86,7 @@ def guidance_config(config: dict[str, Any], costs: str = "all") -> GuidanceConfi
         route=config["guidance_route"] if costs == "all" else 0.0,
         comfort=config["guidance_comfort"],
         half_lane_width_m=config["guidance_half_lane_width_m"],
+        offroad_stride=config["guidance_offroad_stride"],
         schedule=GuidanceSchedule(step_size=config["guidance_step_size"],
                                   inner_steps=config["guidance_inner_steps"],
                                   active_fraction=config["guidance_active_fraction"],
