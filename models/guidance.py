@@ -12,11 +12,11 @@ only what a planner knows at the current step (the scene batch of `models.inputs
     offroad     the ego's box (its direction of travel, the config's length and width)
                 against the road edges of the scene's map (the safety metric's rule and
                 function, ``models.geometry.edge_signed_distance``): sum over the corners and
-                every `offroad_stride`-th step (8th) of relu(signed distance + margin)^2 *
-                dt; a scene whose map
-                holds no road edge (the lanes-only map of the paper's features config) uses
-                the lane rule instead, which ``offroad_rule = "lane"`` picks for every scene:
-                the distance of each waypoint to the nearest drivable lane centreline
+                every `offroad_stride`-th step (8th) of relu(signed distance +
+                margin)^2 * dt; a scene whose map holds no road edge (the lanes-only map
+                of the paper's features config) uses the lane rule instead, which
+                ``offroad_rule = "lane"`` picks for every scene: the distance of each
+                waypoint (every `offroad_stride`-th) to the nearest drivable lane centreline
                 (lanes that are not bike lanes), sum of relu(d - half lane width)^2 * dt
     route       the goal points (the planner's own goal input, the paper's **oracle**: the
                 logged future at the features config's goal offsets, route +1..+5 s or the

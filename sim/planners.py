@@ -13,10 +13,10 @@ execute one, chosen without the logged future (:data:`SELECTION_RULES`):
 :func:`with_safety_stop` wraps any planner in a **safety stop** (:class:`SafetyStop`): where
 the plan it returns brings the ego's box into contact with an agent ahead that it follows or
 that stands, extrapolated at constant velocity from the replan step (what the costs assume),
-within `horizon_s`, the plan
-keeps its path but is re-timed to brake at a constant deceleration to a stop `buffer_m`
-before its last point short of the contact (at most `max_decel`; never faster along the path
-than the plan). It reads only the planner's own input (the agents' current states).
+within `horizon_s`, the plan keeps its path but is re-timed to brake at a constant
+deceleration to a stop `buffer_m` before its last point short of the contact (at most
+`max_decel`; never faster along the path than the plan). It reads only the planner's own
+input (the agents' current states).
 """
 
 from __future__ import annotations
