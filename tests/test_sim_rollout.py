@@ -149,3 +149,24 @@ def test_the_safety_stop_leaves_real_logged_driving_as_it_drove(real):
     assert m["progress"][full].min() > 0.98
     assert np.median(m["ade"][full]) < 0.1
     assert m["offroad"].sum() <= 1
+
+
+def test_the_safety_stop_keeps_constant_velocity_out_of_most_of_its_collisions():
+    """Constant velocity drives into what stands or slows ahead; through the safety stop it
+    brakes for it (48 synthetic scenes: 7 collisions without the stop, 3 with it, all at
+    fault; the limit leaves room for a rollout that flips on another CPU's rounding)."""
+    config = SyntheticConfig(num_scenarios=48, seed=11)
+    worlds, samples = [], []
+    for i in range(48):
+        sc = decode_scenario(make_scenario(config, i).SerializeToString(deterministic=True))
+        ego = int(sc.sdc_track_index)
+        if sc.tracks.valid[ego, 10:].all():
+            worlds.append(World.build(sc, ego, FeatureConfig()))
+            samples.append(extract_sample(sc, ego, FeatureConfig()))
+    start = stack(samples)
+    plain = _score(simulate(worlds, start, planners.constant_velocity), start)
+    stopped = _score(simulate(worlds, start, planners.with_safety_stop(
+        planners.constant_velocity)), start)
+    assert plain["collision"].sum() >= 5
+    assert stopped["collision"].sum() <= 0.6 * plain["collision"].sum()
+    assert stopped["progress"].mean() > plain["progress"].mean() - 0.05
