@@ -165,6 +165,14 @@ CASES: dict[str, Case] = {          # "SCRIPT" or "SCRIPT (what)": a case of SCR
         ((r"^\| planner \| rollouts/s \| ms/rollout \|", 1),
          (row(r"(log replay|constant velocity|bc mlp|diffusion( guided)? \(cost\))", 6), 5)),
         chain=True),
+    "closed_loop_study.py": Case(
+        ("--artifacts", "{art}", "--set", "train.preset=demo", "--set", "train.steps=2",
+         "--set", "simulate.k=2", "--set", "simulate.num_steps=2", "--set",
+         "simulate.max_samples=3", "--split", "heldout", "--safety-stop", "--collisions"),
+        ((r"^# diffusion_guided on heldout, \d+ rollouts, stop 3 s / 2 m", 1),
+         (r"^\| collision \| offroad \| collision_or_offroad \|", 1),
+         (r"^\|" + N * 7 + r" \d+ of \d+ replans \|$", 1)),
+        chain=True),
     "study_planner.py": Case(
         ("--artifacts", "{art}", "--steps", "2", "--only", "demo", "--samplers", "N=20",
          "--samples", "3", "--k", "2", "--out", "{tmp}/study.json"),
