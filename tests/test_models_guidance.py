@@ -31,6 +31,7 @@ from models.inputs import input_statistics, scene_batch
 from models.networks import LatentDiffusion
 from models.planner import Planner
 
+from _egos import kept_egos, real_paths, stack
 from _models import A, K, SHAPES, TINY, store_arrays
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -446,3 +447,19 @@ def test_guided_predictions_ignore_the_ground_truth_and_the_eval_arrays(toy):
     first = predict(batch, one, 0)
     assert np.array_equal(first, predict(batch, two, 0))
     assert not np.array_equal(first, plain)
+
+
+@pytest.mark.parametrize("stride", [4, 8])
+def test_the_off_road_cost_leaves_real_logged_driving_almost_alone(stride):
+    """The real egos' logged futures, scored by the off-road guidance cost (its 0.3 m margin
+    included) at the default stride (8) and the previous one (4): at most 2 of the 22 cost
+    anything (2 at both strides; one turns into a driveway across a road edge, as the
+    metric's floor says)."""
+    from features.extract import extract_sample
+
+    egos = kept_egos(real_paths(), "tracks_to_predict")
+    samples = stack([extract_sample(sc, e, FeatureConfig()) for sc, e in egos])
+    scene = scene_batch(samples, slice(None), "route", 0)
+    logged = torch.as_tensor(samples["future"], dtype=torch.float32)[:, None]
+    cost = EdgeOffroadCost(scene, stride=stride)(logged)[:, 0]
+    assert len(egos) == 22 and int((cost > 0).sum()) <= 2
