@@ -6,6 +6,7 @@ runs behind the safety stop's and the off-road stride's choices in the README.
     python benchmarks/closed_loop_study.py --artifacts ART --safety-stop --horizon 2 --buffer 1
     python benchmarks/closed_loop_study.py --artifacts ART --planner log_replay --safety-stop
     python benchmarks/closed_loop_study.py --artifacts ART --collisions    # what it hits
+    python benchmarks/closed_loop_study.py --artifacts ART --out guided.parquet  # per rollout
 
 The store must hold what the simulate stage would use (the same lookup; `--set` overrides as
 on the command line, e.g. `--set evaluate.guidance_offroad_stride=4`). Every sample of
@@ -27,6 +28,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -94,6 +96,8 @@ def main() -> int:
     p.add_argument("--standing", type=float, default=stop.standing_speed,
                    help="its standing agents' speed below which any heading counts, m/s")
     p.add_argument("--collisions", action="store_true", help="describe each first contact")
+    p.add_argument("--out", type=Path, help="write the per-rollout rates here (Parquet: the "
+                   "sample index, then one column per rate), to pair two runs by scene")
     args = p.parse_args()
     torch.set_num_threads(1)
     config = load_config(None, [*args.set, f"simulate.split={args.split}",
@@ -116,6 +120,7 @@ def main() -> int:
 
     t0 = time.perf_counter()
     metrics: dict[str, list] = {k: [] for k in RATES}
+    samples: list[np.ndarray] = []
     hits: list[dict] = []
     for task in s.tasks:
         worlds = sim_task._worlds(task, features)
@@ -131,6 +136,7 @@ def main() -> int:
             m["collision_or_offroad"] = m["collision"] | m["offroad"]
             for k in RATES:
                 metrics[k].append(np.asarray(m[k], np.float64))
+            samples.append(np.asarray(task.sample_index)[rows])
             if args.collisions:
                 hits += contacts(out, batch, m)
     means = {k: float(np.concatenate(v).mean()) for k, v in metrics.items()}
@@ -144,6 +150,10 @@ def main() -> int:
     print("|" + "---|" * (len(RATES) + 1))
     print("| " + " | ".join(f"{means[k]:.3f}" for k in RATES)
           + f" | {sum(braked)} of {len(braked)} replans |")
+    if args.out:
+        pl.DataFrame({"sample": np.concatenate(samples),
+                      **{k: np.concatenate(v) for k, v in metrics.items()}}
+                     ).write_parquet(args.out)
     if hits:
         standing = sum(h["agent_speed"] < 0.5 for h in hits)
         print(f"\n{len(hits)} collided rollouts: {sum(h['ahead_m'] > 0 for h in hits)} with the "

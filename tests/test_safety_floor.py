@@ -16,10 +16,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from matplotlib.path import Path as MplPath
 
 from features import FeatureConfig, extract_sample
-from models.safety import SafetyConfig, ego_history_xy, eval_batch, plan_heading, safety_metrics
+from models.geometry import box_corners, edge_signed_distance
+from models.safety import (SafetyConfig, edge_inputs, ego_history_xy, eval_batch, plan_heading,
+                           safety_metrics)
 from womd_curation import iter_scenarios
+from womd_curation.scenario import FeatureKind
 from womd_curation.synthetic import SyntheticConfig, generate_shards
 
 from _egos import SAMPLES, SCENARIONET, kept_egos, real_paths, stack
@@ -65,6 +69,38 @@ def test_real_logged_driving_stays_on_the_road_but_for_a_driveway(real, real_flo
     assert [(sid[:15], track) for sid, track in off] == [DRIVEWAY]
     assert real_floor["offroad_lane"].sum() == 6
     assert real_floor["offroad_unknown"].mean() < 0.05
+
+
+def test_the_off_road_real_ego_is_beyond_the_edge_only_inside_a_driveway(real):
+    """The corners of the driveway ego's box that cross a road edge (the headline rule's
+    signed distance > 0) are exactly those inside one of the scenario's DRIVEWAY polygons,
+    at every step: the ego leaves the road where the map draws a driveway, nowhere else.
+    (waymax's definition, the headline, does not look at driveways, so it counts.)"""
+    arrays, who = real
+    i = [(sid[:15], track) for sid, track in who].index(DRIVEWAY)
+    sc = next(rec.scenario for p in real_paths() for rec in iter_scenarios(str(p))
+              if rec.scenario.scenario_id[:15] == DRIVEWAY[0])
+    one = {k: v[i:i + 1] for k, v in arrays.items()}
+    batch, config = eval_batch(one, slice(None)), SafetyConfig()
+    plans = torch.from_numpy(one["future"]).double()[:, None]
+    heading = plan_heading(plans, config.min_motion_m, ego_history_xy(batch).to(plans),
+                           config.savgol_window)
+    direction = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
+    corners = box_corners(plans, direction, batch["eval_ego_size"][:, None, None])
+    sd = edge_signed_distance(corners.flatten(1, 3), *edge_inputs(batch, config.edge_max_dz_m))
+    valid = one["future_valid"][0]
+    beyond = sd.view(corners.shape[:-1])[0, 0].numpy()[valid] > 0          # (n, 4)
+    t, e = sc.tracks, DRIVEWAY[1]
+    c, s = np.cos(t.wrapped_heading()[e, 10]), np.sin(t.wrapped_heading()[e, 10])
+    local = corners[0, 0].numpy()[valid]
+    world = np.stack([t.x[e, 10] + c * local[..., 0] - s * local[..., 1],
+                      t.y[e, 10] + s * local[..., 0] + c * local[..., 1]], axis=-1)
+    mf = sc.map_features
+    in_driveway = np.zeros(beyond.shape, bool)
+    for j in mf.indices_of(FeatureKind.DRIVEWAY):
+        in_driveway |= MplPath(mf.points_of(j)[:, :2]).contains_points(
+            world.reshape(-1, 2)).reshape(beyond.shape)
+    assert beyond.sum() >= 10 and np.array_equal(beyond, in_driveway)
 
 
 @pytest.mark.xfail(strict=True, reason="1 of 22 real egos (4.5 %) turns into a driveway "
