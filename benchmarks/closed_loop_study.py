@@ -130,7 +130,8 @@ def main() -> int:
         for b0 in range(0, len(ok), s.config["batch_scenes"]):
             rows = ok[b0:b0 + s.config["batch_scenes"]]
             batch = {k: v[rows] for k, v in start.items()}
-            out = simulate([worlds[i] for i in rows], batch, plan, SimConfig())
+            out = simulate([worlds[i] for i in rows], batch, plan,
+                           SimConfig(goals_past_log=s.config["goals_past_log"]))
             m = rollout_metrics(out.states, np.ones(out.states.shape[:2], bool),
                                 rollout_batch(batch, slice(None)), ClosedLoopConfig())
             m["collision_or_offroad"] = m["collision"] | m["offroad"]

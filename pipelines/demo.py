@@ -118,7 +118,8 @@ def _simulate_summary(ctx: RunContext, sim: Manifest, ev: Manifest) -> list[str]
             for name, keys in summary["experiments"].items()}
     open_loop = open_loop_min_ade(json.loads((ctx.store.path("evaluate", ev.fingerprint)
                                               / "summary.json").read_text()),
-                                  ev.config["k"], sim.config["guidance_weight"])
+                                  ev.config["k"], sim.config["guidance_weight"],
+                                  sim.config.get("guidance_costs", "no_oracle"))
     failed = f" ({c['failed']} rollouts not run: see tables.md)" if c["failed"] else ""
     parts = ", ".join(f"{k} {v:.0f} s" for k, v in c["seconds"].items())
     return [f"simulate  {c['samples']} {c['split']} samples closed loop, {c['runs']} runs, "

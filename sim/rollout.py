@@ -23,7 +23,7 @@ from sim.agents import IDMAgents, IDMConfig
 from sim.dynamics import BicycleLimits, step
 from sim.planners import PlanFn
 from sim.tracker import TrackerConfig, track
-from sim.world import World, scene_at
+from sim.world import GOALS_PAST_LOG, World, scene_at
 
 AGENT_MODES = ("log", "idm")
 AGENT_IS_VEHICLE = AGENT_CHANNELS.index("is_vehicle")
@@ -37,10 +37,13 @@ class SimConfig:
         limits: the bicycle's action limits.
         tracker: the tracker's gains.
         idm: the reactive agents' parameters.
+        goals_past_log: a replan's goal points past the log's end (``sim.world``):
+            "constant_velocity" (the log extrapolated) or "none" (invalid, zeros).
     """
 
     replan_every: int = 10
     agents: str = "log"
+    goals_past_log: str = "constant_velocity"
     limits: BicycleLimits = field(default_factory=BicycleLimits)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     idm: IDMConfig = field(default_factory=IDMConfig)
@@ -50,6 +53,9 @@ class SimConfig:
             raise ValueError(f"replan_every: 1..{FUTURE_STEPS} steps, got {self.replan_every}")
         if self.agents not in AGENT_MODES:
             raise ValueError(f"agents: one of {AGENT_MODES}, got {self.agents!r}")
+        if self.goals_past_log not in GOALS_PAST_LOG:
+            raise ValueError(f"goals_past_log: one of {GOALS_PAST_LOG}, got "
+                             f"{self.goals_past_log!r}")
 
 
 @dataclass(frozen=True)
@@ -136,7 +142,8 @@ def simulate(worlds: Sequence[World], start: Mapping[str, np.ndarray], plan: Pla
             shared = {key: scene_at(sc, c0 + i, worlds[0].config)
                       for key, sc in scenarios.items()}
             built = [w.sample_at(c0 + i, states[j, :i], _agents_so_far(
-                reactive, ag_xy, ag_h, ag_v, j, i, len(w.agents)), shared[id(w.scenario)])
+                reactive, ag_xy, ag_h, ag_v, j, i, len(w.agents)), shared[id(w.scenario)],
+                goals_past_log=config.goals_past_log)
                      for j, w in enumerate(worlds)]
             t1 = time.perf_counter()
             local = plan(_stack([s for s, _ in built]), i // r)

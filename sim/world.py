@@ -8,7 +8,12 @@ ego rows from the current step on are the simulated states, and (reactive agents
 simulated agents' rows are theirs, with ``current_time_index = t``: the ego history is the
 simulated past, the other agents and the map as logged at ``t``, the signal states those
 of ``t``. The goal points of that sample are the logged ego positions still ahead of ``t``
-(the paper's oracle goal, as in open loop); none past the log's last step.
+(the paper's oracle goal, as in open loop). Goal points past the log's last valid ego step
+(every replan after 4 s has some: the log ends at 9 s) are, by default
+(``goals_past_log="constant_velocity"``), the log's last state extrapolated at its logged
+velocity, so that the goal input keeps the form the models were trained on; ``"none"``
+leaves them invalid (zeros), as the store writes a sample whose log ends early, which the
+models read as a goal at the ego and brake for (the README: closed loop).
 """
 
 from __future__ import annotations
@@ -25,6 +30,10 @@ from womd_curation.scenario import Scenario
 class SimError(ValueError):
     """A rollout cannot be simulated (the scenario is too short, the ego invalid at the
     current step): the stage records the reason for that rollout."""
+
+
+GOALS_PAST_LOG = ("constant_velocity", "none")
+"""What a replan's goal points past the log's last valid ego step are (the module docstring)."""
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -143,12 +152,16 @@ class World:
         arrays["valid"][idx, rows] = valid
 
     def sample_at(self, step: int, ego: np.ndarray, agents: tuple[np.ndarray, ...] | None
-                  = None, scene: Scene | None = None, eval_arrays: bool = False
+                  = None, scene: Scene | None = None, eval_arrays: bool = False,
+                  goals_past_log: str = "constant_velocity"
                   ) -> tuple[dict[str, np.ndarray], Pose]:
         """(the planner input at `step`: a sample as the store holds it, its frame in the
         scene frame). Arguments as :meth:`scenario_at`; `scene`: a prepared scene of the
         same scenario at `step` whose map to reuse (see :func:`scene_at`); `eval_arrays`:
-        also the evaluation-only arrays (no planner reads them; zeros when False)."""
+        also the evaluation-only arrays (no planner reads them; zeros when False);
+        `goals_past_log`: one of :data:`GOALS_PAST_LOG` (the module docstring)."""
+        if goals_past_log not in GOALS_PAST_LOG:
+            raise ValueError(f"goals_past_log: one of {GOALS_PAST_LOG}, got {goals_past_log!r}")
         sc = self.scenario_at(step, ego, agents)
         prepared = prepare_scene(sc, self.config) if scene is None else Scene(
             sc, self.config, scene.polylines)
@@ -160,9 +173,37 @@ class World:
         t = sc.tracks
         world = Pose(float(t.x[self.ego, step]), float(t.y[self.ego, step]),
                      float(_wrap(np.float64(t.heading[self.ego, step]))))
+        if goals_past_log == "constant_velocity":
+            self._extrapolate_goals(sample, step, world)
         local = self.frame.from_parent(np.array([world.x, world.y]))
         return sample, Pose(float(local[0]), float(local[1]),
                             float(_wrap(world.heading - self.frame.heading)))
+
+
+    def _extrapolate_goals(self, sample: dict[str, np.ndarray], step: int, pose: Pose
+                           ) -> None:
+        """Fills `sample`'s invalid goal points (in place; the sample's frame is `pose`, in
+        world coordinates) with the logged ego's last valid state moved on at its logged
+        velocity to each point's step (held where the velocity is not finite)."""
+        route, endpoint = sample["goal_route_valid"], sample["goal_endpoint_valid"]
+        if route.all() and endpoint.all():
+            return
+        t, e = self.scenario.tracks, self.ego
+        last = int(np.flatnonzero(t.valid[e])[-1])     # >= start: World.build checks it
+        v = np.array([t.velocity_x[e, last], t.velocity_y[e, last]], np.float64)
+        v = v if np.isfinite(v).all() else np.zeros(2)
+        origin = np.array([t.x[e, last], t.y[e, last]], np.float64)
+
+        def at(steps: np.ndarray) -> np.ndarray:
+            return pose.from_parent(origin + v * ((steps - last) * STEP_S)[:, None])
+
+        missing = ~route
+        steps = step + np.asarray(self.config.goal_route_steps)[missing]
+        sample["goal_route"][missing] = at(steps)
+        route[missing] = True
+        if not endpoint.all():
+            sample["goal_endpoint"][:] = at(np.array([step + self.config.goal_endpoint_step]))[0]
+            endpoint[...] = True
 
 
 def scene_at(scenario: Scenario, step: int, config: FeatureConfig) -> Scene:

@@ -54,9 +54,11 @@ PAPER = {
                               "diffusion_guided"],
                  "select": ["cost", "medoid"],
                  "safety_stop": ["bc_mlp", "diffusion", "diffusion_guided"],
+                 "goals_past_log": "constant_velocity",
                  "agents": ["log", "idm"], "replan_every": 10,
                  "replan_sweep": [5, 20], "k": 16, "num_steps": 20, "seed": 0,
-                 "guidance_weight": 4.0, "guidance_active_fraction": 0.2,
+                 "guidance_weight": 4.0, "guidance_costs": "no_oracle",
+                 "guidance_active_fraction": 0.2,
                  "train_preset": "train", "models": "",
                  "batch_scenes": 64, "figure_scenes": 3, "animation": True},
 }

@@ -65,6 +65,42 @@ def test_a_later_input_is_built_from_the_simulated_past_in_its_frame(scenarios):
     assert not sample["future_valid"][60:].any()           # past the log's last step
 
 
+def test_goal_points_past_the_log_are_the_log_extrapolated(scenarios):
+    """At a replan 6 s in, the route goal points at +1 and +2 s are logged; those at +3..+5 s
+    and the 8 s endpoint lie past the log's last step (9 s): by default the log's last
+    state moved on at its logged velocity, valid; with "none" invalid zeros, as the store
+    writes a sample whose log ends early."""
+    sc = scenarios[2]
+    w = _world(sc)
+    states, _ = logged_states(w)
+    at = w.start + 60
+    sample, pose = w.sample_at(at, states[:60])
+    bare, _ = w.sample_at(at, states[:60], goals_past_log="none")
+    offsets = np.asarray(w.config.goal_route_steps)                       # 10, 20, .. 50
+    inside = at + offsets <= 90
+    assert inside.tolist() == [True, True, False, False, False]
+    assert bare["goal_route_valid"].tolist() == inside.tolist()
+    assert not bare["goal_route"][~inside].any() and not bare["goal_endpoint_valid"]
+    assert sample["goal_route_valid"].all() and sample["goal_endpoint_valid"]
+    np.testing.assert_array_equal(sample["goal_route"][inside], bare["goal_route"][inside])
+    t, e = sc.tracks, w.ego
+    v = np.array([t.velocity_x[e, 90], t.velocity_y[e, 90]], np.float64)
+    assert np.linalg.norm(v) > 1.0                                        # it is moving
+    world = w.frame.to_parent(np.array([pose.x, pose.y]))
+    expected = np.array([t.x[e, 90], t.y[e, 90]]) + v * (at + offsets[~inside] - 90)[:, None] * 0.1
+    local = Pose(float(world[0]), float(world[1]), pose.heading + w.frame.heading)
+    np.testing.assert_allclose(sample["goal_route"][~inside], local.from_parent(expected),
+                               atol=1e-4)
+    endpoint = np.array([t.x[e, 90], t.y[e, 90]]) + v * (at + 80 - 90) * 0.1
+    np.testing.assert_allclose(sample["goal_endpoint"], local.from_parent(endpoint), atol=1e-4)
+    # the other arrays are the store's code either way
+    for name in sample:
+        if not name.startswith("goal"):
+            np.testing.assert_array_equal(sample[name], bare[name], err_msg=name)
+    with pytest.raises(ValueError, match="goals_past_log"):
+        w.sample_at(at, states[:60], goals_past_log="hold")
+
+
 def test_a_shared_scene_gives_the_same_input(scenarios):
     sc = scenarios[1]
     w = _world(sc)

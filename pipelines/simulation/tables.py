@@ -86,10 +86,10 @@ def sim_tables(summary: dict[str, dict], plan: dict[str, list[SimRun]]) -> str:
     return "\n".join(out).rstrip()
 
 
-def open_loop_min_ade(evaluate_summary: dict[str, Any], k: int, guidance_weight: float
-                      ) -> dict[str, float | None]:
+def open_loop_min_ade(evaluate_summary: dict[str, Any], k: int, guidance_weight: float,
+                      guidance_costs: str = "no_oracle") -> dict[str, float | None]:
     """{simulate planner: evaluate's minADE at K = k} of the same planner open loop (the
-    ground truth for the expert; the no-oracle guided run at `guidance_weight`)."""
+    ground truth for the expert; the guided run of `guidance_costs` at `guidance_weight`)."""
     out: dict[str, float | None] = {}
     for row in evaluate_summary["runs"].values():
         if row["k"] != k or row["goal"] not in ("-", "none", "route"):
@@ -100,7 +100,7 @@ def open_loop_min_ade(evaluate_summary: dict[str, Any], k: int, guidance_weight:
         if row["method"] == "diffusion" and row["sampler"] == "ddim":
             if not guided and row["num_steps"] == 100 and row["goal"] == "route":
                 name = "diffusion"
-            elif guided == guidance_weight and costs == "no_oracle":
+            elif guided == guidance_weight and costs == guidance_costs:
                 name = "diffusion_guided"
         if name is not None and name not in out:
             out[name] = row["min_ade"]

@@ -145,7 +145,8 @@ def simulate_shard(task: SimTask, group: str, features: dict, models: Models,
     seconds = {"features": 0.0, "planning": 0.0, "dynamics": 0.0, "metrics": 0.0}
     score = ClosedLoopConfig()
     for run in runs:
-        sim = SimConfig(replan_every=run.replan_every, agents=run.agents)
+        sim = SimConfig(replan_every=run.replan_every, agents=run.agents,
+                        goals_past_log=config["goals_past_log"])
         plan = _planner(run, models, fcfg)
         idx = np.flatnonzero(ok)
         for b0 in range(0, len(idx), config["batch_scenes"]):

@@ -7,8 +7,9 @@ runs (pipelines.simulation.runs): every planner of `planners` (diffusion with ea
 `select`, guided diffusion with the first) under each mode of `agents`, and the replan
 period sweep. The models are evaluate's (the same lookup: the resolved `[train]` section
 with `simulate.train_preset`, or `simulate.models`); the guided planner uses evaluate's
-cost guidance without the oracle route cost, at `guidance_weight`, on the last
-`guidance_active_fraction` of its DDIM steps (its own: N = 20 here, evaluate's N = 100).
+cost guidance (`guidance_costs`: by default without the route cost), at `guidance_weight`,
+on the last `guidance_active_fraction` of its DDIM steps (its own: N = 20 here, evaluate's
+N = 100). Goal points past the log's end: `goals_past_log` (sim.world).
 
 Shards are Dask tasks (pipelines.simulation.task); a killed run resumes from the shards
 already done. Artifact layout::
@@ -111,7 +112,7 @@ def setup(ctx: RunContext) -> Setup:
     plan = sim_runs(config)
     models = _models(ctx, config, latents, features, all_runs(plan), refs)
     ev = ctx.section(evaluate.STAGE)
-    guidance = guidance_config(ev, "no_oracle")
+    guidance = guidance_config(ev, config["guidance_costs"])
     guidance = replace(guidance, schedule=replace(
         guidance.schedule, active_fraction=config["guidance_active_fraction"]))
     config["sampling"] = {k: ev[k] for k in ("eta", "clip_sample", "init_noise_scale")}
