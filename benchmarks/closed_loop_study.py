@@ -14,7 +14,8 @@ on the command line, e.g. `--set evaluate.guidance_offroad_stride=4`). Every sam
 sampling and guidance, through the safety stop with the given settings where
 `--safety-stop` (also the expert, which the stage never stops: how often does it brake
 logged driving?). Printed: the rollouts' collision, off-road, collision or off-road,
-progress, uncomfortable, TTC and composite means, the replans the stop braked, and with
+progress, uncomfortable, TTC and composite means, the replans the stop braked, the mean
+speed in each second of the rollouts and of the log (the log where valid), and with
 `--collisions` each collided rollout's first contact (the agent's speed, where it is, the
 ego's speed, how far the agent's constant-velocity extrapolation from the replan was off).
 """
@@ -46,6 +47,7 @@ from pipelines.stages.simulate import setup  # noqa: E402
 from sim import planners  # noqa: E402
 from sim.metrics import ClosedLoopConfig, rollout_batch, rollout_metrics  # noqa: E402
 from sim.rollout import SimConfig, simulate  # noqa: E402
+from sim.world import logged_states  # noqa: E402
 
 RATES = ("collision", "offroad", "collision_or_offroad", "progress", "uncomfortable",
          "ttc_violation", "score")
@@ -121,6 +123,8 @@ def main() -> int:
     t0 = time.perf_counter()
     metrics: dict[str, list] = {k: [] for k in RATES}
     samples: list[np.ndarray] = []
+    speeds: list[np.ndarray] = []                  # (B, 8): each second's mean speed
+    log_speeds: list[np.ndarray] = []              # the same of the log, NaN where invalid
     hits: list[dict] = []
     for task in s.tasks:
         worlds = sim_task._worlds(task, features)
@@ -138,6 +142,10 @@ def main() -> int:
             for k in RATES:
                 metrics[k].append(np.asarray(m[k], np.float64))
             samples.append(np.asarray(task.sample_index)[rows])
+            speeds.append(out.states[..., 3].reshape(len(rows), 8, 10).mean(-1))
+            logged = [logged_states(worlds[i]) for i in rows]
+            v = np.stack([np.where(ok, st[:, 3], np.nan) for st, ok in logged])
+            log_speeds.append(v.reshape(len(rows), 8, 10))
             if args.collisions:
                 hits += contacts(out, batch, m)
     means = {k: float(np.concatenate(v).mean()) for k, v in metrics.items()}
@@ -151,6 +159,11 @@ def main() -> int:
     print("|" + "---|" * (len(RATES) + 1))
     print("| " + " | ".join(f"{means[k]:.3f}" for k in RATES)
           + f" | {sum(braked)} of {len(braked)} replans |")
+    with np.errstate(invalid="ignore"):
+        log_mean = np.nanmean(np.nanmean(np.concatenate(log_speeds), axis=-1), axis=0)
+    print("\nmean speed (m/s) in each second 1..8: rollouts "
+          + " ".join(f"{v:.2f}" for v in np.concatenate(speeds).mean(0))
+          + "; the log " + " ".join(f"{v:.2f}" for v in log_mean))
     if args.out:
         pl.DataFrame({"sample": np.concatenate(samples),
                       **{k: np.concatenate(v) for k, v in metrics.items()}}
