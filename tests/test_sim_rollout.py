@@ -52,6 +52,31 @@ def test_the_expert_follows_the_log(scenes):
     assert (m["score"] > 0.9).mean() > 0.9
 
 
+def test_every_replan_gives_the_planner_five_goal_points(scenes):
+    """The route goal at each of the 8 replans: by default all five points, the logged ones
+    and, past the log's end (replans from 5 s on), the log extrapolated, ahead of the ego as
+    the log drives on; with goals_past_log "none", replan r (r s in) has min(5, 8 - r)."""
+    worlds, start = scenes
+    seen = {}
+
+    def spy(name):
+        def plan(samples, replan):
+            seen.setdefault(name, []).append((samples["goal_route_valid"].copy(),
+                                              samples["goal_route"].copy()))
+            return planners.log_replay(samples, replan)
+        return plan
+
+    simulate(worlds, start, spy("cv"))
+    simulate(worlds, start, spy("none"), SimConfig(goals_past_log="none"))
+    for r, ((valid, goal), (bare_valid, bare)) in enumerate(zip(seen["cv"], seen["none"])):
+        assert valid.all()
+        assert (bare_valid.sum(-1) == min(5, 8 - r)).all()
+        np.testing.assert_array_equal(goal[bare_valid], bare[bare_valid])
+        assert (goal[..., 0][~bare_valid] > 0).all()          # ahead: the egos all drive on
+    with pytest.raises(ValueError, match="goals_past_log"):
+        SimConfig(goals_past_log="hold")
+
+
 def test_a_planner_that_brakes_makes_no_progress(scenes):
     worlds, start = scenes
 

@@ -122,6 +122,8 @@ def test_simulate_resumes_from_the_shards_already_done(trained, tmp_path, monkey
     ("simulate.split=testing", "testing split has no future"),
     ("simulate.planners=[\"teleport\"]", "simulate.planners"),
     ("simulate.safety_stop=[\"log_replay\"]", "simulate.safety_stop"),
+    ("simulate.goals_past_log=hold", "simulate.goals_past_log"),
+    ("simulate.guidance_costs=route", "simulate.guidance_costs"),
     ("simulate.models=evaluate@abc", "simulate.models"),
 ])
 def test_bad_settings_are_one_line_errors(trained, capsys, override, said):
