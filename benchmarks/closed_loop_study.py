@@ -144,7 +144,7 @@ def main() -> int:
             samples.append(np.asarray(task.sample_index)[rows])
             speeds.append(out.states[..., 3].reshape(len(rows), 8, 10).mean(-1))
             logged = [logged_states(worlds[i]) for i in rows]
-            v = np.stack([np.where(ok, st[:, 3], np.nan) for st, ok in logged])
+            v = np.stack([np.where(seen, st[:, 3], np.nan) for st, seen in logged])
             log_speeds.append(v.reshape(len(rows), 8, 10))
             if args.collisions:
                 hits += contacts(out, batch, m)

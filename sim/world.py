@@ -9,11 +9,12 @@ simulated agents' rows are theirs, with ``current_time_index = t``: the ego hist
 simulated past, the other agents and the map as logged at ``t``, the signal states those
 of ``t``. The goal points of that sample are the logged ego positions still ahead of ``t``
 (the paper's oracle goal, as in open loop). Goal points past the log's last valid ego step
-(every replan after 4 s has some: the log ends at 9 s) are, by default
+(every replan from step 50 on has some: the log ends at step 90) are, by default
 (``goals_past_log="constant_velocity"``), the log's last state extrapolated at its logged
 velocity, so that the goal input keeps the form the models were trained on; ``"none"``
-leaves them invalid (zeros), as the store writes a sample whose log ends early, which the
-models read as a goal at the ego and brake for (the README: closed loop).
+leaves them invalid (zeros), as the store writes a sample whose log ends early: an input
+the models never met in training (all five points there), on which they brake (the README:
+closed loop).
 """
 
 from __future__ import annotations

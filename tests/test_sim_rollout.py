@@ -54,7 +54,7 @@ def test_the_expert_follows_the_log(scenes):
 
 def test_every_replan_gives_the_planner_five_goal_points(scenes):
     """The route goal at each of the 8 replans: by default all five points, the logged ones
-    and, past the log's end (replans from 5 s on), the log extrapolated, ahead of the ego as
+    and, past the log's end (replans from 4 s in on), the log extrapolated, ahead of the ego as
     the log drives on; with goals_past_log "none", replan r (r s in) has min(5, 8 - r)."""
     worlds, start = scenes
     seen = {}
