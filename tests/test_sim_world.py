@@ -101,6 +101,33 @@ def test_goal_points_past_the_log_are_the_log_extrapolated(scenarios):
         w.sample_at(at, states[:60], goals_past_log="hold")
 
 
+def test_an_ego_whose_log_ends_early_gets_its_goal_extrapolated_from_the_start(scenarios):
+    """An ego whose log ends at step 70: at the current step the store leaves its 8 s
+    endpoint (step 90) invalid; the simulator's input is the store's sample but for that
+    point, the log's last state moved on at its velocity (with "none": the store's, exactly)."""
+    from dataclasses import replace
+
+    sc = scenarios[3]
+    e = int(sc.sdc_track_index)
+    valid = sc.tracks.valid.copy()
+    valid[e, 71:] = False
+    short = replace(sc, tracks=replace(sc.tracks, valid=valid))
+    w = World.build(short, e, FeatureConfig())
+    stored = extract_sample(short, e, w.config)
+    assert stored["goal_route_valid"].all() and not stored["goal_endpoint_valid"]
+    bare, _ = w.sample_at(w.start, np.zeros((0, 4)), eval_arrays=True, goals_past_log="none")
+    sample, _ = w.sample_at(w.start, np.zeros((0, 4)), eval_arrays=True)
+    for name in stored:
+        np.testing.assert_array_equal(bare[name], stored[name], err_msg=name)
+        if not name.startswith("goal_endpoint"):
+            np.testing.assert_array_equal(sample[name], stored[name], err_msg=name)
+    t = short.tracks
+    v = np.array([t.velocity_x[e, 70], t.velocity_y[e, 70]], np.float64)
+    end = np.array([t.x[e, 70], t.y[e, 70]]) + v * 2.0                  # step 90: 2 s on
+    assert sample["goal_endpoint_valid"]
+    np.testing.assert_allclose(sample["goal_endpoint"], w.frame.from_parent(end), atol=1e-4)
+
+
 def test_a_shared_scene_gives_the_same_input(scenarios):
     sc = scenarios[1]
     w = _world(sc)
