@@ -87,6 +87,8 @@ def test_simulate_writes_rollouts_metrics_and_tables(trained, capsys):
     assert "non-reactive agents (log replay)" in tables and "reactive agents (IDM)" in tables
     assert "### Replan period, non-reactive agents (log replay)" in tables
     assert "| diffusion guided (cost) + safety stop |" in tables
+    assert tables.startswith("Split validation; diffusion K = ") and (
+        "goal points past the log: constant_velocity; safety stop: 3 s, 2 m, 45 deg" in tables)
     summary = json.loads((d / "summary.json").read_text())
     assert set(summary["seconds"]) >= {"features", "planning", "dynamics"}
     capsys.readouterr()

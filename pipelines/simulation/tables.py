@@ -60,9 +60,23 @@ def _table(keys: list[str], summary: dict[str, dict], first: str) -> list[str]:
     return lines
 
 
-def sim_tables(summary: dict[str, dict], plan: dict[str, list[SimRun]]) -> str:
-    """Markdown: one table per agents mode (every planner), then the replan-period sweep."""
-    out: list[str] = []
+def settings_line(config: dict[str, Any]) -> str:
+    """One line of what the runs ran with (the stage's fingerprinted section)."""
+    g = config["guidance"]["schedule"]
+    stop = config["simulator"]["safety_stop"]
+    return (f"Split {config['split']}; diffusion K = {config['k']}, DDIM N = "
+            f"{config['num_steps']}, initial noise x {config['sampling']['init_noise_scale']:g}"
+            f"; guided: w = {config['guidance_weight']:g}, {config['guidance_costs']} costs, the "
+            f"last {g['active_fraction']:g} of the steps; goal points past the log: "
+            f"{config['goals_past_log']}; safety stop: {stop['horizon_s']:g} s, "
+            f"{stop['buffer_m']:g} m, {stop['lead_deg']:g} deg, {stop['standing_speed']:g} m/s.")
+
+
+def sim_tables(summary: dict[str, dict], plan: dict[str, list[SimRun]],
+               config: dict[str, Any] | None = None) -> str:
+    """Markdown: the settings (given the stage's `config`), one table per agents mode (every
+    planner), then the replan-period sweep."""
+    out: list[str] = [settings_line(config), ""] if config is not None else []
     modes = dict.fromkeys(r.agents for r in plan["main"])
     names = {"log": "non-reactive agents (log replay)", "idm": "reactive agents (IDM)"}
     for mode in modes:

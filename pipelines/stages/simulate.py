@@ -50,7 +50,7 @@ from sim.tracker import TrackerConfig
 from womd_curation import storage
 
 STAGE = "simulate"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: tables.md opens with the settings line
 
 
 def check_config(section: dict[str, Any]) -> None:
@@ -190,7 +190,7 @@ def _assemble(writer: ArtifactWriter, keys: list[str], config: dict,
                                                   "experiments": {n: [r.key for r in rs]
                                                                   for n, rs in plan.items()}},
                                                  indent=2, allow_nan=True) + "\n")
-    (out / "tables.md").write_text(tables.sim_tables(summary, plan) + "\n")
+    (out / "tables.md").write_text(tables.sim_tables(summary, plan, config) + "\n")
     from pipelines.simulation.figures import write_figures
 
     figures = write_figures(out, metrics, rollouts, group, config)
