@@ -25,25 +25,18 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _cli import parser  # noqa: E402
+from _cli import parser, simulate_setup, store_options  # noqa: E402
 from _timing import load_average  # noqa: E402
 
-from pipelines.artifacts import ArtifactStore  # noqa: E402
-from pipelines.config import load_config  # noqa: E402
 from pipelines.simulation.runs import DIFFUSION, PLANNERS, SimRun  # noqa: E402
 from pipelines.simulation.task import simulate_shard  # noqa: E402
-from pipelines.stages.base import RunContext  # noqa: E402
-from pipelines.stages.simulate import setup  # noqa: E402
 
 PARTS = ("features", "planning", "dynamics", "metrics")
 
 
 def main() -> int:
     p = parser(__doc__)
-    p.add_argument("--artifacts", required=True, help="the artifact store")
-    p.add_argument("--set", action="append", default=[], metavar="STAGE.KEY=VALUE",
-                   help="configuration overrides, as `pipelines run --set`")
-    p.add_argument("--split", default="heldout", help="the split rolled out")
+    store_options(p, "heldout")
     p.add_argument("--samples", type=int, default=32, help="scenes rolled out per planner")
     p.add_argument("--planners", default=",".join(PLANNERS), help="planners, comma-separated")
     p.add_argument("--agents", default="log", choices=("log", "idm"), help="other agents")
@@ -54,9 +47,7 @@ def main() -> int:
                    help="the planners with the safety stop (sim.planners.with_safety_stop)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    config = load_config(None, [*args.set, f"simulate.split={args.split}",
-                                f"simulate.max_samples={args.samples}"])
-    s = setup(RunContext(store=ArtifactStore(args.artifacts), config=config))
+    s = simulate_setup(args, f"simulate.max_samples={args.samples}")
     task = s.tasks[0]
     planners = [x for x in args.planners.split(",") if x]
     rule = s.config["select"][0]

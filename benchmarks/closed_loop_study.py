@@ -34,16 +34,12 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _cli import parser  # noqa: E402
+from _cli import parser, simulate_setup, store_options  # noqa: E402
 
 from features.config import FeatureConfig  # noqa: E402
 from models.safety import collision_pairs  # noqa: E402
-from pipelines.artifacts import ArtifactStore  # noqa: E402
-from pipelines.config import load_config  # noqa: E402
 from pipelines.simulation import task as sim_task  # noqa: E402
 from pipelines.simulation.runs import DIFFUSION, PLANNERS, SimRun  # noqa: E402
-from pipelines.stages.base import RunContext  # noqa: E402
-from pipelines.stages.simulate import setup  # noqa: E402
 from sim import planners  # noqa: E402
 from sim.metrics import ClosedLoopConfig, rollout_batch, rollout_metrics  # noqa: E402
 from sim.rollout import SimConfig, simulate  # noqa: E402
@@ -83,10 +79,7 @@ def contacts(out, start: dict, m: dict) -> list[dict]:
 
 def main() -> int:
     p = parser(__doc__)
-    p.add_argument("--artifacts", required=True, help="the artifact store")
-    p.add_argument("--set", action="append", default=[], metavar="STAGE.KEY=VALUE",
-                   help="configuration overrides, as `pipelines run --set`")
-    p.add_argument("--split", default="validation", help="the split rolled out")
+    store_options(p, "validation")
     p.add_argument("--planner", default="diffusion_guided", choices=PLANNERS,
                    help="the planner rolled out (the stage's models and settings)")
     p.add_argument("--safety-stop", action="store_true", help="through the safety stop")
@@ -102,9 +95,7 @@ def main() -> int:
                    "sample index, then one column per rate), to pair two runs by scene")
     args = p.parse_args()
     torch.set_num_threads(1)
-    config = load_config(None, [*args.set, f"simulate.split={args.split}",
-                                f"simulate.planners=[\"{args.planner}\"]"])
-    s = setup(RunContext(store=ArtifactStore(args.artifacts), config=config))
+    s = simulate_setup(args, f"simulate.planners=[\"{args.planner}\"]")
     features = FeatureConfig.from_mapping(s.features)
     run = SimRun(args.planner, s.config["select"][0] if args.planner in DIFFUSION else "-",
                  "log", 10)
