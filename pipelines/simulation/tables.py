@@ -73,10 +73,10 @@ def settings_line(config: dict[str, Any]) -> str:
 
 
 def sim_tables(summary: dict[str, dict], plan: dict[str, list[SimRun]],
-               config: dict[str, Any] | None = None) -> str:
-    """Markdown: the settings (given the stage's `config`), one table per agents mode (every
+               config: dict[str, Any]) -> str:
+    """Markdown: the settings of the stage's `config`, one table per agents mode (every
     planner), then the replan-period sweep."""
-    out: list[str] = [settings_line(config), ""] if config is not None else []
+    out: list[str] = [settings_line(config), ""]
     modes = dict.fromkeys(r.agents for r in plan["main"])
     names = {"log": "non-reactive agents (log replay)", "idm": "reactive agents (IDM)"}
     for mode in modes:
