@@ -41,6 +41,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -58,17 +59,15 @@ class LaneSegments:
     Attributes:
         x, y: (Q,) float64 lane vertices, lane after lane; segment i runs from vertex i to
             i + 1 (only i in [seg_start[l], seg_start[l] + seg_count[l]) are lane segments).
-        ux, uy, length: (Q - 1,) float64 unit direction and length of segment i (0 for a
-            degenerate segment, which is never "aligned").
         seg_start, seg_count: (L,) int64 first segment and number of segments per lane.
         xmin, xmax, ymin, ymax: (L,) float64 bounding box of each lane.
+
+    A segment's direction and length (:meth:`segments`) are computed for the segments a
+    query reaches only: most of a map's lanes are far from every stationary vehicle.
     """
 
     x: np.ndarray
     y: np.ndarray
-    ux: np.ndarray
-    uy: np.ndarray
-    length: np.ndarray
     seg_start: np.ndarray
     seg_count: np.ndarray
     xmin: np.ndarray
@@ -87,21 +86,31 @@ class LaneSegments:
         src = mf.point_offsets[lanes][owner] + np.arange(owner.size) - first[owner]
         x = mf.points[src, 0].astype(np.float64)
         y = mf.points[src, 1].astype(np.float64)
-        dx, dy = np.diff(x), np.diff(y)
-        length = np.hypot(dx, dy)
-        good = np.isfinite(length) & (length > 1e-9)
-        inv = np.where(good, 1.0 / np.where(good, length, 1.0), 0.0)
         if x.size:
             box = [np.minimum.reduceat(x, first), np.maximum.reduceat(x, first),
                    np.minimum.reduceat(y, first), np.maximum.reduceat(y, first)]
         else:
             box = [np.zeros(0)] * 4
-        return cls(x, y, dx * inv, dy * inv, np.where(good, length, 0.0), first,
-                   (n - 1).astype(np.int64), *box)
+        return cls(x, y, first, (n - 1).astype(np.int64), *box)
 
     @property
     def num_lanes(self) -> int:
         return int(self.seg_start.size)
+
+    def segments(self, gi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ux, uy, length) (n,) float64 of segments gi (n,): unit direction and length, 0
+        for a degenerate segment (never "aligned"). Elementwise, so a segment's values do not
+        depend on which others are asked for."""
+        dx, dy = self.x[gi + 1] - self.x[gi], self.y[gi + 1] - self.y[gi]
+        length = np.hypot(dx, dy)
+        good = np.isfinite(length) & (length > 1e-9)
+        inv = np.where(good, 1.0 / np.where(good, length, 1.0), 0.0)
+        return dx * inv, dy * inv, np.where(good, length, 0.0)
+
+    @cached_property
+    def length(self) -> np.ndarray:
+        """(Q - 1,) the length of every segment i (vertex i to i + 1), as :meth:`segments`."""
+        return self.segments(np.arange(max(self.x.size - 1, 0)))[2]
 
     def on_lane(self, xy: np.ndarray, heading: np.ndarray, max_offset_m: float,
                 max_misalign_rad: float) -> np.ndarray:
@@ -120,12 +129,12 @@ class LaneSegments:
         gi = self.seg_start[li][pair] + np.arange(pair.size) - np.repeat(np.cumsum(cnt) - cnt, cnt)
         ci = ci[pair]
         wx, wy = xy[ci, 0] - self.x[gi], xy[ci, 1] - self.y[gi]
-        ux, uy = self.ux[gi], self.uy[gi]
-        t = np.clip(wx * ux + wy * uy, 0.0, self.length[gi])
+        ux, uy, length = self.segments(gi)
+        t = np.clip(wx * ux + wy * uy, 0.0, length)
         close = np.hypot(wx - t * ux, wy - t * uy) <= max_offset_m
         # |angle(heading, segment)| <= max  <=>  cos of it >= cos(max); degenerate: never
         aligned = ((np.cos(heading[ci]) * ux + np.sin(heading[ci]) * uy
-                    >= np.cos(max_misalign_rad) - 1e-12) & (self.length[gi] > 0))
+                    >= np.cos(max_misalign_rad) - 1e-12) & (length > 0))
         out[ci[close & aligned]] = True
         return out
 

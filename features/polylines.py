@@ -232,9 +232,10 @@ class MapPolylines:
     @classmethod
     def build(cls, mf: MapFeatures, signals: TrafficSignals, current_step: int,
               kinds: tuple[str, ...]) -> MapPolylines:
-        codes = np.asarray([KIND_BY_NAME[k] for k in kinds], np.int8)
+        wanted = np.zeros(256, bool)  # FeatureKind code -> one of `kinds`
+        wanted[[KIND_BY_NAME[k] for k in kinds]] = True
         npts = mf.num_points()
-        features = np.flatnonzero(np.isin(mf.kind, codes) & (npts > 0)).astype(np.int64)
+        features = np.flatnonzero(wanted[mf.kind.astype(np.uint8)] & (npts > 0)).astype(np.int64)
         src = _gather(mf.point_offsets, npts, features)
         px, py = _f64(mf.points[src, 0]), _f64(mf.points[src, 1])
         # Corrupt points (NaN, inf, or finite but beyond any real coordinate) make their
