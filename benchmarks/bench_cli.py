@@ -20,7 +20,10 @@ store (so input digests are computed, as on a first run), median of `--repeats`:
   speed-ups, and the driver's serial share of each: the part of its wall time
   outside the shard tasks, from the stages' own timings (`pipelines run` logs per stage
   "built in S s"; the shard-task phases are timed in-process by wrapping
-  `pipelines.execution.run_tasks`, see `_SHARE`).
+  `pipelines.execution.run_tasks`, see `_SHARE`); and how many cores the `--workers 1` run
+  already keeps busy (its CPU time over its wall time: threads hash the inputs and compress
+  the store beside the tasks), which bounds the speed-up any number of workers can give on
+  this machine's cores.
 
 `--records real` (default where ../shared/womd_samples exists) replicates the one real WOMD
 scenario there into shards (ego = tracks_to_predict: its SDC does not move, so with ego = sdc
@@ -122,12 +125,14 @@ def curate_features(tree: Path, shards: Path, art: Path, overrides: list[str]) -
 
 
 def run_data(tree: Path, shards: Path, art: Path, overrides: list[str], workers: int,
-             scheduler: str | None = None) -> tuple[float, float]:
-    """Wall of `run data` (fresh store) and the time of its shard-task phases."""
+             scheduler: str | None = None) -> tuple[float, float, float]:
+    """Wall of `run data` (fresh store), the time of its shard-task phases, and the CPU
+    time of the command's processes (all of it with `--workers 1`; without the workers of a
+    cluster, which are not its children)."""
     where = ["--scheduler", scheduler] if scheduler else ["--workers", str(workers)]
-    wall, _, out = cli(tree, "run", "data", "--input", str(shards), "--artifacts", str(art),
-                       *where, "--no-progress", *overrides, script=_SHARE)
-    return wall, sum(float(x) for x in re.findall(r"^tasks ([\d.]+)$", out, re.M))
+    wall, cpu, out = cli(tree, "run", "data", "--input", str(shards), "--artifacts", str(art),
+                         *where, "--no-progress", *overrides, script=_SHARE)
+    return wall, sum(float(x) for x in re.findall(r"^tasks ([\d.]+)$", out, re.M)), cpu
 
 
 _CLUSTER = """
@@ -249,13 +254,20 @@ def main() -> None:
               f"records (ego = sdc); target >= 1.8x at 2 workers. Serial share: the part of "
               f"the wall time outside the shard tasks")
         for tree in trees:
-            w1 = med(x for x, _ in walls[tree, setups[0][0]])
+            w1 = med(x for x, _, _ in walls[tree, setups[0][0]])
             for label, _, _ in setups:
                 runs = walls[tree, label]
-                wall = med(x for x, _ in runs)
-                serial = med((x - t) / x for x, t in runs)
+                wall = med(x for x, _, _ in runs)
+                serial = med((x - t) / x for x, t, _ in runs)
                 print(f"  [{tree}] {label}: {wall:.2f} s, speed-up {w1 / wall:.2f}x, serial "
-                      f"share {serial:.0%} (runs {', '.join(f'{x:.2f}' for x, _ in runs)})")
+                      f"share {serial:.0%} (runs {', '.join(f'{x:.2f}' for x, _, _ in runs)})")
+            # In process, the whole run is this one process: its CPU time says how many cores
+            # it already keeps busy (threads hashing inputs and compressing the store), which
+            # bounds what more workers can add.
+            busy = med(c / x for x, _, c in walls[tree, setups[0][0]])
+            print(f"  [{tree}] --workers 1 keeps {busy:.2f} cores busy (CPU s / wall s): "
+                  f"for the same CPU work, {os.cpu_count()} cores can make it at most "
+                  f"{(os.cpu_count() or 1) / busy:.2f}x faster")
         print(f"load average at end {os.getloadavg()[0]:.1f}")
 
 

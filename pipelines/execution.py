@@ -120,6 +120,8 @@ def _new_client(execution: Execution) -> Iterator[Any]:
 
 _METHOD_KEY = "distributed.worker.multiprocessing-method"
 _preload: set[str] = set()
+_WARM_MODULE = "pipelines.worker_warm"  # imported last by the forkserver: see that module
+WARM_ENV = "EV_WARM_MODULES"  # the forkserver's: the task modules whose warm_up() it runs
 
 
 def preload_task_modules(modules: Sequence[str]) -> None:
@@ -146,12 +148,14 @@ def _start_method() -> str:
 def start_local_workers(execution: Execution, tasks: int) -> None:
     """Begin what a LocalCluster for `tasks` tasks needs before it is asked for, so that it
     overlaps the driver's own work (e.g. hashing the inputs): the forkserver, a clean process
-    that imports the task modules once and from which each worker is forked (ready in ~0.1 s,
-    instead of 1-2 s of imports of its own on a spawned process). Plain fork is not used: it
-    would copy the driver's threads' state (Dask's event loop, polars' and BLAS's pools).
-    The workers' environment is the driver's when the cluster starts (`_worker_env`); their
-    `sys.path` is the driver's when the forkserver started. Nothing happens where the tasks
-    run in this process or on a given scheduler."""
+    that imports the task modules once, runs their `warm_up()` (`pipelines.worker_warm`: the
+    tasks' compiled functions loaded) and forks each worker from there (ready in ~0.1 s with
+    nothing left to load, instead of 1-2 s of imports and ~0.5 s of numba on its first task
+    for a spawned process). Plain fork is not used: it would copy the driver's threads' state
+    (Dask's event loop, polars' and BLAS's pools). The workers' environment is the driver's
+    when the cluster starts (`_worker_env`); their `sys.path` is the driver's when the
+    forkserver started. Nothing happens where the tasks run in this process or on a given
+    scheduler."""
     if not (runs_in_process(execution, tasks) or execution.scheduler) \
             and _start_method() == "forkserver":
         _ensure_forkserver()
@@ -165,13 +169,13 @@ def _ensure_forkserver() -> None:
     import distributed.utils
 
     multiprocessing.get_context("forkserver").set_forkserver_preload(
-        ["distributed", *sorted(_preload)])
+        ["distributed", *sorted(_preload), _WARM_MODULE])
     # What Dask sets before it spawns a worker, one BLAS / OpenMP thread per worker: the
     # forkserver's imports must see it, since the workers inherit the server's environment.
     # Not its MALLOC_TRIM_THRESHOLD_: returning freed memory to the system at once doubled
     # the time of curate's tasks here (each record's arrays are mapped and unmapped again).
     env = {k: str(v) for k, v in dask.config.get("distributed.nanny.pre-spawn-environ").items()
-           if k != "MALLOC_TRIM_THRESHOLD_"}
+           if k != "MALLOC_TRIM_THRESHOLD_"} | {WARM_ENV: ",".join(sorted(_preload))}
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     try:

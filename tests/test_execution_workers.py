@@ -36,6 +36,41 @@ def test_local_workers_come_from_a_forkserver_with_the_task_modules_imported():
     assert all(s == (server, True, "1", "1") for s in seen), seen
 
 
+def test_local_workers_start_with_the_tasks_compiled_functions_loaded():
+    """The forkserver ran the stage modules' warm_up(): a worker's decoder and map kernels are
+    loaded before its first task (numba's start, ~0.5 s, is not paid per worker)."""
+    def probe():
+        import sys
+
+        from features import _pieces_jit
+        from womd_curation.wire_walk import walk
+
+        return (len(walk.overloads), len(_pieces_jit.layout.overloads),
+                sys.modules["pipelines.worker_warm"].WARMED)
+
+    import multiprocessing.forkserver
+
+    multiprocessing.forkserver._forkserver._stop()  # one started by an earlier test preloaded
+    preload_task_modules(["pipelines.stages.curate", "pipelines.stages.features"])  # others
+    execution = Execution(workers=2)
+    start_local_workers(execution, tasks=8)
+    with dask_client(execution) as client:
+        seen = list(client.run(probe).values())
+    assert seen == [(1, 1, ["pipelines.stages.curate", "pipelines.stages.features"])] * 2
+
+
+def test_the_forkserver_warms_only_the_modules_it_was_asked_to(monkeypatch):
+    """A stage that imports the decoding stages (pca does) does not pay for their warm-up;
+    a warm-up that fails is skipped."""
+    import pipelines.worker_warm as ww
+
+    assert ww.warm_task_modules([]) == []
+    assert ww.warm_task_modules(["pipelines.stages.pca", "no.such.module"]) == []
+    monkeypatch.setattr("pipelines.stages.features._warm_extraction", lambda: 1 / 0)
+    assert ww.warm_task_modules(["pipelines.stages.curate", "pipelines.stages.features"]) \
+        == ["pipelines.stages.curate"]
+
+
 def test_local_workers_see_the_environment_of_when_the_cluster_starts(monkeypatch):
     """Set after the forkserver started (as credentials often are): the workers still see
     it, as spawned ones would."""

@@ -75,4 +75,13 @@ def decode_scenario(data: bytes, *, path: str = "<bytes>", offset: int | None = 
     return scenario
 
 
-__all__ = ["DecodeTally", "decode_scenario", "scenario_from_proto"]
+_WARM_RECORD = b"\x2a\x04warm"  # a Scenario with only scenario_id = "warm" (field 5)
+
+
+def warm_up() -> None:
+    """Load the compiled decoder: numba's on-disk cache of the walk and numba's own start
+    (~0.5 s in a fresh process, paid by the first record otherwise), on a one-field record."""
+    decode_scenario(_WARM_RECORD)
+
+
+__all__ = ["DecodeTally", "decode_scenario", "scenario_from_proto", "warm_up"]

@@ -22,6 +22,7 @@ from pipelines.stages.base import RunContext, StageError, build_artifact
 from womd_curation import storage
 from womd_curation.curation import CurationConfig, curate_scenario
 from womd_curation.decode import DecodeTally, decode_scenario
+from womd_curation.decode import warm_up as _warm_decoder
 from womd_curation.errors import DecodeError, ShardError
 from womd_curation.sources import SPLITS, find_split_shards, find_url_split_shards
 from womd_curation.tfrecord import read_records
@@ -140,6 +141,12 @@ def _counts(table: pa.Table) -> dict:
             "rejected_by_reason": by_reason, "kept_by_split": dict(sorted(splits.items()))}
 
 
+def warm_up() -> None:
+    """Load what a task runs compiled (the decoder): the forkserver of the local workers
+    runs it (`pipelines.worker_warm`)."""
+    _warm_decoder()
+
+
 def check_config(config: dict) -> CurationConfig:
     """The [curate] section as a CurationConfig; ConfigError (exit 2) naming the key."""
     try:
@@ -202,4 +209,4 @@ def _fail_on_corrupt(ctx: RunContext, table: pa.Table, tasks: list[ShardTask]) -
 
 
 __all__ = ["REPORT_FILE", "SCHEMA", "STAGE", "ShardTask", "check_config",
-           "curate_shard", "run"]
+           "curate_shard", "run", "warm_up"]

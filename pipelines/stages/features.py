@@ -33,6 +33,7 @@ from features.extract import extract_sample, prepare_scene
 from features.schema import SCHEMA_VERSION as SAMPLE_SCHEMA_VERSION
 from features.schema import sample_arrays
 from features.summary import sample_summary
+from features.warm import warm_up as _warm_extraction
 from pipelines.artifacts import ArtifactWriter, Manifest
 from pipelines.card import card_data, write_card
 from pipelines.config import ConfigError
@@ -42,6 +43,7 @@ from pipelines.stages.curate import REFERENCE_KEY, ipc_bytes, read_ipc, referenc
 from pipelines.stages.base import RunContext, StageError, build_artifact
 from womd_curation import storage
 from womd_curation.decode import DecodeTally, decode_scenario
+from womd_curation.decode import warm_up as _warm_decoder
 from womd_curation.errors import ShardError
 from womd_curation.framing import RawRecord
 from womd_curation.tfrecord import read_records, read_records_at
@@ -255,6 +257,13 @@ def _write_store(writer: ArtifactWriter, tasks: list[FeatureTask], keys: list[st
     return frame, slow
 
 
+def warm_up() -> None:
+    """Load what a task runs compiled (the decoder, the map kernels): the forkserver of the
+    local workers runs it (`pipelines.worker_warm`)."""
+    _warm_decoder()
+    _warm_extraction()
+
+
 def check_config(config: dict) -> FeatureConfig:
     """The [features] section as a FeatureConfig; ConfigError (exit 2) naming the key."""
     try:
@@ -321,4 +330,4 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
 
 
 __all__ = ["FeatureTask", "INDEX_FILE", "STAGE", "STORE", "check_config", "features_partial",
-           "features_shard", "run"]
+           "features_shard", "run", "warm_up"]

@@ -1,0 +1,32 @@
+"""Imported last by the forkserver that forks the local Dask workers (see
+`pipelines.execution.start_local_workers`): runs `warm_up()` of the task modules the
+forkserver preloaded (named in its environment, `EV_WARM_MODULES`), so that every worker
+forked from it starts with the tasks' compiled functions loaded (numba's start and on-disk
+cache, ~0.5 s that each worker would otherwise pay on its first task). A failure only loses
+that head start, and must not stop the forkserver (an exception other than ImportError here
+would)."""
+
+from __future__ import annotations
+
+import importlib
+import os
+
+ENV = "EV_WARM_MODULES"  # = pipelines.execution.WARM_ENV (not imported: it imports Dask)
+
+
+def warm_task_modules(names: list[str]) -> list[str]:
+    """Run `warm_up()` of each module named that has one; the names of those that ran
+    without error."""
+    warmed = []
+    for name in names:
+        try:
+            warm = getattr(importlib.import_module(name), "warm_up", None)
+            if callable(warm):
+                warm()
+                warmed.append(name)
+        except Exception:  # noqa: BLE001  (the first task reports a real problem)
+            continue
+    return warmed
+
+
+WARMED = warm_task_modules([n for n in os.environ.get(ENV, "").split(",") if n])
