@@ -18,9 +18,10 @@ store (so input digests are computed, as on a first run), median of `--repeats`:
   and with `--scheduler` on a LocalCluster of `--cluster` processes started beforehand (its
   start not timed; more processes than cores only simulate a larger machine's driver), the
   speed-ups, and the driver's serial share of each: the part of its wall time
-  outside the shard tasks, from the stages' own timings (`pipelines run` logs per stage
-  "built in S s"; the shard-task phases are timed in-process by wrapping
-  `pipelines.execution.run_tasks`, see `_SHARE`); and how many cores the `--workers 1` run
+  outside the shard tasks (timed in the command's process by wrapping
+  `pipelines.execution.run_tasks`, see `_SHARE`), with the timeline of its phases (hashing
+  the inputs, the cluster's start until it is ready, each stage and its shard tasks, as
+  medians of the runs' start and end); and how many cores the `--workers 1` run
   already keeps busy (its CPU time over its wall time: threads hash the inputs and compress
   the store beside the tasks), which bounds the speed-up any number of workers can give on
   this machine's cores.
@@ -52,23 +53,49 @@ from _cli import parser
 REPO = Path(__file__).resolve().parents[1]
 REAL_SAMPLE = REPO.parent / "shared" / "womd_samples" / "motion_data_one_scenario.tfrecord"
 
-# Runs the CLI in-process with the shard-task phases timed: prints "tasks S" per phase.
+# Runs the CLI in-process with its phases timed: prints "phase NAME START END" (seconds from
+# the script's start) for the input hashing, the cluster's start (until it is ready), each
+# stage and its shard tasks.
 _SHARE = """
-import sys, time
+import contextlib, sys, time
+T0 = time.perf_counter()
+import pipelines.artifacts.digests as digests
 import pipelines.execution as ex
+import pipelines.stages.base as base
 from pipelines.cli import main
-inner = ex.run_tasks
-def timed(*a, **kw):
+
+def phase(name, start):
+    print(f"phase {name} {start - T0:.4f} {time.perf_counter() - T0:.4f}", file=sys.stderr)
+
+def timed(label, inner):
+    def wrapped(*a, **kw):
+        t = time.perf_counter()
+        try:
+            return inner(*a, **kw)
+        finally:
+            phase(label(*a), t)
+    return wrapped
+
+ex.run_tasks = timed(lambda stage, *a: f"tasks:{stage}", ex.run_tasks)
+digests._hash_all = timed(lambda *a: "hash", digests._hash_all)
+new_client = ex._new_client
+@contextlib.contextmanager
+def client(execution):
     t = time.perf_counter()
-    try:
-        return inner(*a, **kw)
-    finally:
-        print(f"tasks {time.perf_counter() - t:.4f}", file=sys.stderr)
-ex.run_tasks = timed
-for name in ("curate", "features"):
-    __import__(f"pipelines.stages.{name}", fromlist=["run_tasks"]).run_tasks = timed
+    with new_client(execution) as c:
+        phase("cluster", t)
+        yield c
+ex._new_client = client
+build = timed(lambda ctx, stage, *a: f"stage:{stage}", base.build_artifact)
+for name in ("curate", "features", "stats", "pca", "latents"):
+    module = __import__(f"pipelines.stages.{name}", fromlist=["build_artifact"])
+    module.build_artifact = build
+    if hasattr(module, "run_tasks"):
+        module.run_tasks = ex.run_tasks
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    code = main(sys.argv[1:])
+    phase("end", time.perf_counter())
+    sys.exit(code)
 """
 
 
@@ -125,14 +152,29 @@ def curate_features(tree: Path, shards: Path, art: Path, overrides: list[str]) -
 
 
 def run_data(tree: Path, shards: Path, art: Path, overrides: list[str], workers: int,
-             scheduler: str | None = None) -> tuple[float, float, float]:
-    """Wall of `run data` (fresh store), the time of its shard-task phases, and the CPU
-    time of the command's processes (all of it with `--workers 1`; without the workers of a
-    cluster, which are not its children)."""
+             scheduler: str | None = None) -> tuple[float, float, float, dict]:
+    """Wall of `run data` (fresh store), the time of its shard-task phases, the CPU time of
+    the command's processes (all of it with `--workers 1`; without the workers of a cluster,
+    which are not its children), and its phases {name: (start, end)} (see `_SHARE`)."""
     where = ["--scheduler", scheduler] if scheduler else ["--workers", str(workers)]
     wall, cpu, out = cli(tree, "run", "data", "--input", str(shards), "--artifacts", str(art),
                          *where, "--no-progress", *overrides, script=_SHARE)
-    return wall, sum(float(x) for x in re.findall(r"^tasks ([\d.]+)$", out, re.M)), cpu
+    phases = {m[0]: (float(m[1]), float(m[2]))
+              for m in re.findall(r"^phase (\S+) ([\d.]+) ([\d.]+)$", out, re.M)}
+    tasks = sum(e - b for name, (b, e) in phases.items() if name.startswith("tasks:"))
+    return wall, tasks, cpu, phases
+
+
+def _timeline(runs: list[dict]) -> str:
+    """The phases of some runs, medians of their starts and ends, in order of start."""
+    names = sorted({n for r in runs for n in r}, key=lambda n: statistics.median(
+        r[n][0] for r in runs if n in r))
+    parts = []
+    for n in names:
+        b = statistics.median(r[n][0] for r in runs if n in r)
+        e = statistics.median(r[n][1] for r in runs if n in r)
+        parts.append(f"{n} {e:.2f}" if n == "end" else f"{n} {b:.2f}-{e:.2f}")
+    return ", ".join(parts)
 
 
 _CLUSTER = """
@@ -254,17 +296,19 @@ def main() -> None:
               f"records (ego = sdc); target >= 1.8x at 2 workers. Serial share: the part of "
               f"the wall time outside the shard tasks")
         for tree in trees:
-            w1 = med(x for x, _, _ in walls[tree, setups[0][0]])
+            w1 = med(x for x, _, _, _ in walls[tree, setups[0][0]])
             for label, _, _ in setups:
                 runs = walls[tree, label]
-                wall = med(x for x, _, _ in runs)
-                serial = med((x - t) / x for x, t, _ in runs)
+                wall = med(x for x, _, _, _ in runs)
+                serial = med((x - t) / x for x, t, _, _ in runs)
                 print(f"  [{tree}] {label}: {wall:.2f} s, speed-up {w1 / wall:.2f}x, serial "
-                      f"share {serial:.0%} (runs {', '.join(f'{x:.2f}' for x, _, _ in runs)})")
+                      f"share {serial:.0%} (runs {', '.join(f'{x[0]:.2f}' for x in runs)})")
+                print(f"      phases, s from the command's start (medians): "
+                      f"{_timeline([x[3] for x in runs])}")
             # In process, the whole run is this one process: its CPU time says how many cores
             # it already keeps busy (threads hashing inputs and compressing the store), which
             # bounds what more workers can add.
-            busy = med(c / x for x, _, c in walls[tree, setups[0][0]])
+            busy = med(c / x for x, _, c, _ in walls[tree, setups[0][0]])
             print(f"  [{tree}] --workers 1 keeps {busy:.2f} cores busy (CPU s / wall s): "
                   f"for the same CPU work, {os.cpu_count()} cores can make it at most "
                   f"{(os.cpu_count() or 1) / busy:.2f}x faster")
