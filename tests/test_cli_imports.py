@@ -61,3 +61,23 @@ def test_a_single_shard_starts_no_cluster_whatever_the_workers(tmp_path):
         f"    result = main(['run', 'curate', '--input', {str(tmp_path / 'in')!r}, "
         f"'--artifacts', {str(tmp_path / 'art')!r}, '--workers', '2', '--no-progress'])\n")
     assert out == {"heavy": [], "result": 0}
+
+
+def test_the_command_freezes_its_objects_before_the_interpreter_exits(tmp_path):
+    """`pipelines` (the console script and `python -m pipelines`) is `entry()`: main(), then
+    gc.freeze(), so the interpreter's exit does not walk every object the imports made;
+    atexit handlers still run (they print here), and main() itself freezes nothing."""
+    code = ("import atexit, gc, sys\n"
+            "atexit.register(lambda: print('frozen at exit:', gc.get_freeze_count() > 0))\n"
+            "from pipelines.cli import entry, main\n"
+            f"assert main(['ls', '--artifacts', {str(tmp_path)!r}]) == 0\n"
+            "assert gc.get_freeze_count() == 0\n"
+            f"sys.argv = ['pipelines', 'ls', '--artifacts', {str(tmp_path)!r}]\n"
+            "sys.exit(entry())\n")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines()[-1] == "frozen at exit: True"
+    scripts = (REPO / "pyproject.toml").read_text()
+    assert 'pipelines = "pipelines.cli:entry"' in scripts
+    assert "entry()" in (REPO / "pipelines" / "__main__.py").read_text()
