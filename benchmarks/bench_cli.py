@@ -9,7 +9,8 @@ store (so input digests are computed, as on a first run), median of `--repeats`:
 
 - `pipelines --help`;
 - `run curate` on one shard (the fixed cost of a command: start-up, imports, digests, the
-  report) and `run features` after it;
+  report, the interpreter's exit) and `run features` after it (`--only-fixed`: only these
+  and `--help`);
 - marginal rates, `--workers 1`: (records or kept samples of `--shards` shards minus those of
   one shard) / (the difference of their wall times), so that fixed costs cancel; "curate +
   features" is kept samples per second of both commands together;
@@ -62,7 +63,7 @@ T0 = time.perf_counter()
 import pipelines.artifacts.digests as digests
 import pipelines.execution as ex
 import pipelines.stages.base as base
-from pipelines.cli import main
+from pipelines.cli import entry
 
 def phase(name, start):
     print(f"phase {name} {start - T0:.4f} {time.perf_counter() - T0:.4f}", file=sys.stderr)
@@ -93,7 +94,7 @@ for name in ("curate", "features", "stats", "pca", "latents"):
     if hasattr(module, "run_tasks"):
         module.run_tasks = ex.run_tasks
 if __name__ == "__main__":
-    code = main(sys.argv[1:])
+    code = entry()  # as the `pipelines` command runs it (sys.argv[1:])
     phase("end", time.perf_counter())
     sys.exit(code)
 """
@@ -209,6 +210,8 @@ def _report_tree(name: str, one: list[dict], many: list[dict], helps: list[float
     for stage, target in (("curate", "   (target <= 2.5 s wall)"), ("features", "")):
         print(f"{f'run {stage}, 1 shard, --workers 1':<40} {med(x[stage] for x in one):7.2f} "
               f"({med(x[stage + ' cpu'] for x in one):6.2f}){target}")
+    if not many:
+        return
     d_rec = many[0]["records"] - one[0]["records"]
     d_kept = many[0]["kept"] - one[0]["kept"]
     print(f"marginal, --workers 1 ({one[0]['records']} -> {many[0]['records']} records, "
@@ -242,6 +245,9 @@ def main() -> None:
                          "base worktree and this one) to interleave their runs")
     ap.add_argument("--skip-scaling", action="store_true", help="leave out `run data` 1 -> 2")
     ap.add_argument("--only-scaling", action="store_true", help="only `run data` 1 -> 2")
+    ap.add_argument("--only-fixed", action="store_true",
+                    help="only a command's fixed cost: `--help` and the 1-shard `run curate` / "
+                         "`run features` (cheap: give many --repeats)")
     ap.add_argument("--cluster", type=int, default=4,
                     help="also `run data --scheduler` on a LocalCluster of this many processes "
                          "started beforehand (0: not)")
@@ -252,10 +258,13 @@ def main() -> None:
         work = Path(tmp)
         small, large = work / "one", work / "many"
         overrides = make_shards(small, args.records, args.per_shard, 1)
-        make_shards(large, args.records, args.per_shard, args.shards)
-        mb = sum(p.stat().st_size for p in (large / "training").iterdir()) / 1e6
+        if not args.only_fixed:
+            make_shards(large, args.records, args.per_shard, args.shards)
+        mb = sum(p.stat().st_size for p in ((small if args.only_fixed else large)
+                                            / "training").iterdir()) / 1e6
+        sizes = "1 shard" if args.only_fixed else f"1 and {args.shards} shards"
         print(f"CLI of {', '.join(map(str, trees))}; {args.records} records, {args.per_shard} "
-              f"per shard, 1 and {args.shards} shards ({mb:.0f} MB); {os.cpu_count()} cores, "
+              f"per shard, {sizes} ({mb:.0f} MB); {os.cpu_count()} cores, "
               f"load average {os.getloadavg()[0]:.1f} at start; medians of {args.repeats}, "
               f"the trees' runs interleaved")
         for i, tree in enumerate([] if args.no_warm else trees):  # warm: the OS file cache,
@@ -268,10 +277,12 @@ def main() -> None:
             for i, tree in enumerate(trees):
                 helps[tree].append(cli(tree, "--help")[0])
                 one[tree].append(curate_features(tree, small, work / f"a1-{i}-{r}", overrides))
-                many[tree].append(curate_features(tree, large, work / f"aN-{i}-{r}", overrides))
+                if not args.only_fixed:
+                    many[tree].append(curate_features(tree, large, work / f"aN-{i}-{r}",
+                                                      overrides))
         for tree in trees if not args.only_scaling else ():
             _report_tree(str(tree), one[tree], many[tree], helps[tree])
-        if args.skip_scaling:
+        if args.skip_scaling or args.only_fixed:
             return
         # Synthetic scenes: PCA cannot fit copies of one scenario (rank 1).
         synth = work / "synth"
