@@ -4,10 +4,16 @@ forkserver preloaded (named in its environment, `EV_WARM_MODULES`), so that ever
 forked from it starts with the tasks' compiled functions loaded (numba's start and on-disk
 cache, ~0.5 s that each worker would otherwise pay on its first task). A failure only loses
 that head start, and must not stop the forkserver (an exception other than ImportError here
-would)."""
+would).
+
+Then it freezes what the imports made out of the cyclic garbage collector (`gc.freeze()`,
+before the forks, as Python's documentation advises for a forking server): the workers'
+collections skip those objects (their pages stay shared with the server), and the server's
+own exit, which a pipe to the `pipelines` command waits for, does not walk them (~1 s)."""
 
 from __future__ import annotations
 
+import gc
 import importlib
 import os
 
@@ -30,3 +36,4 @@ def warm_task_modules(names: list[str]) -> list[str]:
 
 
 WARMED = warm_task_modules([n for n in os.environ.get(ENV, "").split(",") if n])
+gc.freeze()
