@@ -63,7 +63,7 @@ T0 = time.perf_counter()
 import pipelines.artifacts.digests as digests
 import pipelines.execution as ex
 import pipelines.stages.base as base
-from pipelines.cli import entry
+import pipelines.cli as cli
 
 def phase(name, start):
     print(f"phase {name} {start - T0:.4f} {time.perf_counter() - T0:.4f}", file=sys.stderr)
@@ -94,7 +94,8 @@ for name in ("curate", "features", "stats", "pca", "latents"):
     if hasattr(module, "run_tasks"):
         module.run_tasks = ex.run_tasks
 if __name__ == "__main__":
-    code = entry()  # as the `pipelines` command runs it (sys.argv[1:])
+    # as the `pipelines` command runs it (sys.argv[1:]); a tree before entry(): its main()
+    code = cli.entry() if hasattr(cli, "entry") else cli.main(sys.argv[1:])
     phase("end", time.perf_counter())
     sys.exit(code)
 """
