@@ -63,7 +63,11 @@ T0 = time.perf_counter()
 import pipelines.artifacts.digests as digests
 import pipelines.execution as ex
 import pipelines.stages.base as base
-import pipelines.cli as cli
+from pipelines.cli import main
+try:
+    from pipelines.command import entry  # the command's own exit
+except ImportError:  # a tree before it
+    entry = None
 
 def phase(name, start):
     print(f"phase {name} {start - T0:.4f} {time.perf_counter() - T0:.4f}", file=sys.stderr)
@@ -94,8 +98,7 @@ for name in ("curate", "features", "stats", "pca", "latents"):
     if hasattr(module, "run_tasks"):
         module.run_tasks = ex.run_tasks
 if __name__ == "__main__":
-    # as the `pipelines` command runs it (sys.argv[1:]); a tree before entry(): its main()
-    code = cli.entry() if hasattr(cli, "entry") else cli.main(sys.argv[1:])
+    code = entry() if entry else main(sys.argv[1:])  # as `pipelines` runs it (sys.argv[1:])
     phase("end", time.perf_counter())
     sys.exit(code)
 """
@@ -127,8 +130,7 @@ def cli(tree: Path, *args: str, script: str | None = None) -> tuple[float, float
     """Wall time, CPU time (its processes together) and output of one `pipelines` command
     run from `tree`."""
     env = dict(os.environ, PYTHONPATH=str(tree))
-    cmd = [sys.executable, *(["-c", script, *args] if script else ["-m", "pipelines.cli",
-                                                                     *args])]
+    cmd = [sys.executable, *(["-c", script, *args] if script else ["-m", "pipelines", *args])]
     c, t = _cpu_children(), time.perf_counter()
     proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
     wall, cpu = time.perf_counter() - t, _cpu_children() - c

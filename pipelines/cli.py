@@ -8,7 +8,6 @@
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import logging
 import os
@@ -442,16 +441,5 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-def entry() -> int:
-    """The `pipelines` command (console script, `python -m pipelines`): `main()`, then the
-    objects it made are frozen out of the cyclic garbage collector, whose collections at
-    interpreter exit would walk them all (~200k, from the imports: 0.3-0.6 s of a 1.5 s
-    command, `benchmarks/bench_cli.py`). atexit handlers still run, and every file is closed
-    already; in a process that goes on (tests call `main`), nothing is frozen."""
-    code = main()
-    gc.freeze()
-    return code
-
-
 if __name__ == "__main__":
-    sys.exit(entry())
+    sys.exit(main())

@@ -17,7 +17,7 @@ import gc
 import importlib
 import os
 
-ENV = "EV_WARM_MODULES"  # = pipelines.execution.WARM_ENV (not imported: it imports Dask)
+from pipelines.execution import WARM_ENV  # (that module imports Dask only where it runs it)
 
 
 def warm_task_modules(names: list[str]) -> list[str]:
@@ -35,5 +35,5 @@ def warm_task_modules(names: list[str]) -> list[str]:
     return warmed
 
 
-WARMED = warm_task_modules([n for n in os.environ.get(ENV, "").split(",") if n])
+WARMED = warm_task_modules([n for n in os.environ.get(WARM_ENV, "").split(",") if n])
 gc.freeze()

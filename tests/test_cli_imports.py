@@ -64,12 +64,13 @@ def test_a_single_shard_starts_no_cluster_whatever_the_workers(tmp_path):
 
 
 def test_the_command_freezes_its_objects_before_the_interpreter_exits(tmp_path):
-    """`pipelines` (the console script and `python -m pipelines`) is `entry()`: main(), then
+    """`pipelines` (the console script and `python -m pipelines`) is `pipelines.command.entry`:
+    main(), then
     gc.freeze(), so the interpreter's exit does not walk every object the imports made;
     atexit handlers still run (they print here), and main() itself freezes nothing."""
     code = ("import atexit, gc, sys\n"
             "atexit.register(lambda: print('frozen at exit:', gc.get_freeze_count() > 0))\n"
-            "from pipelines.cli import entry, main\n"
+            "from pipelines.cli import main\nfrom pipelines.command import entry\n"
             f"assert main(['ls', '--artifacts', {str(tmp_path)!r}]) == 0\n"
             "assert gc.get_freeze_count() == 0\n"
             f"sys.argv = ['pipelines', 'ls', '--artifacts', {str(tmp_path)!r}]\n"
@@ -79,5 +80,5 @@ def test_the_command_freezes_its_objects_before_the_interpreter_exits(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.splitlines()[-1] == "frozen at exit: True"
     scripts = (REPO / "pyproject.toml").read_text()
-    assert 'pipelines = "pipelines.cli:entry"' in scripts
+    assert 'pipelines = "pipelines.command:entry"' in scripts
     assert "entry()" in (REPO / "pipelines" / "__main__.py").read_text()
