@@ -21,7 +21,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import CancelledError, Future
+from concurrent.futures import CancelledError
 from dataclasses import dataclass
 from typing import Any
 
@@ -56,7 +56,6 @@ def runs_in_process(execution: Execution, tasks: int) -> bool:
 _shared: contextvars.ContextVar[contextlib.ExitStack | None] = contextvars.ContextVar(
     "shared_clients", default=None)
 _clients: dict[Execution, Any] = {}
-_starting: dict[Execution, Future] = {}  # clients being started by start_local_cluster
 
 
 @contextlib.contextmanager
@@ -70,56 +69,19 @@ def shared_clients() -> Iterator[None]:
         finally:
             _shared.reset(token)
             _clients.clear()
-            _starting.clear()
 
 
 @contextlib.contextmanager
 def dask_client(execution: Execution) -> Iterator[Any]:
-    """A `distributed.Client`: on the given scheduler, or on a new LocalCluster (the one
-    :func:`start_local_cluster` began, where it did)."""
+    """A `distributed.Client`: on the given scheduler, or on a new LocalCluster."""
     stack = _shared.get()
     if stack is None:
         with _new_client(execution) as client:
             yield client
         return
     if execution not in _clients:
-        early = _starting.pop(execution, None)
-        _clients[execution] = (early.result() if early is not None  # its error, if any
-                               else stack.enter_context(_new_client(execution)))
+        _clients[execution] = stack.enter_context(_new_client(execution))
     yield _clients[execution]
-
-
-def start_local_cluster(execution: Execution, tasks: int) -> None:
-    """Within :func:`shared_clients`, start the LocalCluster that `tasks` tasks will run on
-    in a thread, so that its start (~1-1.5 s: the scheduler, the workers and their
-    connections) overlaps what the driver does meanwhile; `dask_client` then takes it. For
-    work that is known to come (the curate stage calls it when it must hash new inputs: a
-    stage that turns out to be a cache hit still closes the cluster at the end). Nothing
-    happens where the tasks run in this process or on a given scheduler, or outside
-    shared_clients."""
-    stack = _shared.get()
-    if (stack is None or runs_in_process(execution, tasks) or execution.scheduler
-            or execution in _clients or execution in _starting):
-        return
-    started: Future = Future()
-    manager = _new_client(execution)
-    # Entered in the thread and left at the end in this one: both in one context, since
-    # the Client sets a context variable on entering and resets it on leaving.
-    context = contextvars.copy_context()
-
-    def start() -> None:
-        try:
-            started.set_result(context.run(manager.__enter__))
-        except BaseException as e:  # noqa: BLE001  (dask_client re-raises it)
-            started.set_exception(e)
-
-    def close() -> None:
-        if started.exception() is None:
-            context.run(manager.__exit__, None, None, None)
-
-    threading.Thread(target=start, name="cluster-start", daemon=True).start()
-    _starting[execution] = started
-    stack.callback(close)
 
 
 @contextlib.contextmanager

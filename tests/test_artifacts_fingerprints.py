@@ -88,23 +88,6 @@ def test_describe_inputs_sorted_relative_and_cached(tmp_path, monkeypatch):
         describe_files([data / "missing.tfrecord"])
 
 
-def test_before_hashing_is_called_once_and_only_when_something_is_hashed(tmp_path):
-    data = tmp_path / "training"
-    data.mkdir()
-    for name in ("a", "b"):
-        (data / f"{name}.tfrecord").write_bytes(name.encode())
-    store = ArtifactStore(tmp_path / "artifacts")
-    paths = sorted(data.iterdir())
-    calls = []
-    store.describe_inputs(paths, before_hashing=lambda: calls.append(1))
-    assert calls == [1]  # two files to hash, one call
-    store.describe_inputs(paths, before_hashing=lambda: calls.append(2))
-    assert calls == [1]  # every digest cached: nothing hashed, no call
-    (data / "b.tfrecord").write_bytes(b"changed")
-    store.describe_inputs(paths, before_hashing=lambda: calls.append(3))
-    assert calls == [1, 3]
-
-
 def test_describe_files_outside_base(tmp_path):
     f = tmp_path / "a.tfrecord"
     f.write_bytes(b"a")

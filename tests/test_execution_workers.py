@@ -5,11 +5,10 @@ settings; a start method the user gave Dask is kept."""
 from __future__ import annotations
 
 import dask
-import pytest
 import distributed  # noqa: F401  (its configuration defaults, before any dask.config.set)
 
 from pipelines.execution import (Execution, _start_method, dask_client, preload_task_modules,
-                                 shared_clients, start_local_cluster, start_local_workers)
+                                 start_local_workers)
 
 
 def test_a_start_method_the_user_configured_is_kept():
@@ -85,44 +84,3 @@ def test_local_workers_see_the_environment_of_when_the_cluster_starts(monkeypatc
     monkeypatch.setenv("EV_TEST_LATE_SETTING", "set late")
     with dask_client(execution) as client:
         assert set(client.run(probe).values()) == {"set late"}
-
-
-def test_a_cluster_started_early_is_the_one_the_tasks_get():
-    """Within shared_clients, start_local_cluster begins the LocalCluster in a thread (the
-    curate stage calls it before hashing new inputs); dask_client takes that client, once."""
-    execution = Execution(workers=2)
-    with shared_clients():
-        start_local_cluster(execution, tasks=8)
-        start_local_cluster(execution, tasks=8)  # a second call starts nothing more
-        with dask_client(execution) as first:
-            assert len(first.scheduler_info()["workers"]) == 2
-            assert first.submit(sum, [1, 2]).result() == 3
-        with dask_client(execution) as again:
-            assert again is first
-    assert first.status == "closed"
-
-
-def test_no_early_cluster_where_none_would_run(monkeypatch):
-    """In process (one worker, or one task), on a given scheduler or outside shared_clients
-    nothing is started; a start that failed is the tasks' error."""
-    import pipelines.execution as ex
-
-    started = []
-    monkeypatch.setattr(ex, "_new_client", lambda e: started.append(e))
-    start_local_cluster(Execution(workers=2), tasks=8)  # outside shared_clients
-    with shared_clients():
-        start_local_cluster(Execution(workers=1), tasks=8)
-        start_local_cluster(Execution(workers=2), tasks=1)
-        start_local_cluster(Execution(scheduler="tcp://127.0.0.1:1"), tasks=8)
-    assert started == []
-
-    class Failing:
-        def __enter__(self):
-            raise RuntimeError("no cluster today")
-
-    monkeypatch.setattr(ex, "_new_client", lambda e: Failing())
-    with shared_clients():
-        start_local_cluster(Execution(workers=2), tasks=8)
-        with pytest.raises(RuntimeError, match="no cluster today"):
-            with dask_client(Execution(workers=2)):
-                pass

@@ -62,16 +62,13 @@ def sha256_input(path: str) -> str:
 def describe_files(paths: Iterable[str | os.PathLike[str]], *,
                    base: str | os.PathLike[str] | None = None,
                    digest_cache: str | os.PathLike[str] | None = None,
-                   hasher: Hasher | None = None,
-                   before_hashing: Callable[[], None] | None = None) -> list[dict[str, Any]]:
+                   hasher: Hasher | None = None) -> list[dict[str, Any]]:
     """``[{"path", "size", "digest"}]`` for raw input files, sorted by path.
 
     ``path`` is relative to ``base`` (posix) when given, else as passed. ``digest`` is the hex
     sha256 of the content. With ``digest_cache`` (a JSON file), digests of files whose
     (absolute path, size, mtime_ns, inode) did not change are reused instead of re-read.
-    ``hasher`` computes the digests that are not cached (default: threads here);
-    ``before_hashing`` is called once before it, where some local file must be hashed (never
-    when every digest is cached): to begin what follows beside the hashing.
+    ``hasher`` computes the digests that are not cached (default: threads here).
     Object URLs get the records of the module docstring: only their metadata is read (one
     listing of ``base``), except in stores without a content identity.
     Raises ArtifactError naming a file that cannot be read.
@@ -109,8 +106,6 @@ def describe_files(paths: Iterable[str | os.PathLike[str]], *,
                     and hit[:3] == stamp else None)
     missing = [p for p in paths if stats[p][3] is None]
     if missing:
-        if before_hashing is not None:
-            before_hashing()
         try:
             digests = _hash_all([str(p) for p in missing], hasher)
         except OSError as e:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -191,19 +191,15 @@ class ArtifactStore:
 
     def describe_inputs(self, paths: Iterable[str | os.PathLike[str]], *,
                         base: str | os.PathLike[str] | None = None,
-                        hasher: Hasher | None = None,
-                        before_hashing: Callable[[], None] | None = None
-                        ) -> list[dict[str, Any]]:
+                        hasher: Hasher | None = None) -> list[dict[str, Any]]:
         """:func:`describe_files` with the store's digest cache (re-reads only changed files);
-        ``hasher`` computes the digests that must be computed (e.g. on Dask workers),
-        ``before_hashing`` is called before local files are hashed."""
+        ``hasher`` computes the digests that must be computed (e.g. on Dask workers)."""
         cache: Path | None = self.root / DIGEST_CACHE_NAME
         try:
             self.root.mkdir(parents=True, exist_ok=True)
         except OSError:
             cache = None  # a store we cannot write: digests are simply not cached
-        return describe_files(paths, base=base, digest_cache=cache, hasher=hasher,
-                              before_hashing=before_hashing)
+        return describe_files(paths, base=base, digest_cache=cache, hasher=hasher)
 
     def writer(self, stage: str, fp: str, *, wait: bool = True, timeout: float | None = None,
                force: bool = False) -> ArtifactWriter:

@@ -17,8 +17,7 @@ import pyarrow.parquet as pq
 
 from pipelines.artifacts import ArtifactWriter, Manifest
 from pipelines.config import ConfigError
-from pipelines.execution import (input_hasher, run_tasks, start_local_cluster,
-                                 start_local_workers)
+from pipelines.execution import input_hasher, run_tasks, start_local_workers
 from pipelines.stages.base import RunContext, StageError, build_artifact
 from womd_curation import storage
 from womd_curation.curation import CurationConfig, curate_scenario
@@ -163,11 +162,8 @@ def run(ctx: RunContext) -> tuple[Manifest, bool]:
     check_config(config)
     root, tasks = plan_tasks(ctx.input, ctx.split)
     start_local_workers(ctx.execution, len(tasks))  # beside the hashing below
-    # New inputs (to be hashed) all but promise a build: the cluster starts beside the hashing.
-    shards = ctx.store.describe_inputs(
-        [t.path for t in tasks], base=root,
-        hasher=input_hasher(ctx.execution, remote=isinstance(root, str)),
-        before_hashing=lambda: start_local_cluster(ctx.execution, len(tasks)))
+    shards = ctx.store.describe_inputs([t.path for t in tasks], base=root, hasher=input_hasher(
+        ctx.execution, remote=isinstance(root, str)))
     by_path = {s["path"]: s for s in shards}
     inputs = {"shards": [by_path[t.shard] | {"split": t.split} for t in tasks]}
     keys = [f"{i:06d}" for i in range(len(tasks))]
