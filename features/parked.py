@@ -41,7 +41,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import cached_property
 
 import numpy as np
 
@@ -106,11 +105,6 @@ class LaneSegments:
         good = np.isfinite(length) & (length > 1e-9)
         inv = np.where(good, 1.0 / np.where(good, length, 1.0), 0.0)
         return dx * inv, dy * inv, np.where(good, length, 0.0)
-
-    @cached_property
-    def length(self) -> np.ndarray:
-        """(Q - 1,) the length of every segment i (vertex i to i + 1), as :meth:`segments`."""
-        return self.segments(np.arange(max(self.x.size - 1, 0)))[2]
 
     def on_lane(self, xy: np.ndarray, heading: np.ndarray, max_offset_m: float,
                 max_misalign_rad: float) -> np.ndarray:

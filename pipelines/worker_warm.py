@@ -35,5 +35,8 @@ def warm_task_modules(names: list[str]) -> list[str]:
     return warmed
 
 
-WARMED = warm_task_modules([n for n in os.environ.get(WARM_ENV, "").split(",") if n])
-gc.freeze()
+# Only in the forkserver (which has WARM_ENV): imported elsewhere (a test), nothing happens.
+WARMED: list[str] = []
+if WARM_ENV in os.environ:
+    WARMED = warm_task_modules([n for n in os.environ[WARM_ENV].split(",") if n])
+    gc.freeze()

@@ -125,6 +125,6 @@ def test_long_lane_segments():
     scn = make_scenario([track(37.3, 0.4, 0.0), track(60, -3.0, 0.0), track(0, -6.0, 0.0)],
                         feats)
     lanes = LaneSegments.from_map(scn.map_features)
-    assert lanes.num_lanes == 1 and lanes.length.sum() == 200.0
+    assert lanes.num_lanes == 1 and lanes.segments(np.arange(lanes.x.size - 1))[2].sum() == 200.0
     got = parked_flags(scn.tracks, np.array([0, 1, 2]), CURRENT, CAUSAL, lanes=lanes)
     np.testing.assert_array_equal(got, [False, True, True])
