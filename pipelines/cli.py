@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -209,7 +210,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         gate = RankGate.join(ctx.section("train"))
     preload_task_modules([module for name in stages for module in getattr(
         STAGES[name], "WORKER_MODULES", (f"pipelines.stages.{name}",))])
-    with shared_clients():  # one Dask cluster for the whole chain
+    # one Dask cluster for the whole chain; torchrun's process group left before exit
+    with shared_clients(), gate or contextlib.nullcontext():
         for name in stages:
             def work(name: str = name) -> list:
                 if name == "train" and args.stage == "all":  # every model evaluate needs

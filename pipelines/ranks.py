@@ -49,6 +49,16 @@ class RankGate:
         place, _ = train.join_ranks(train_section)
         return cls(place, distributed.waiting_group(place, wait_s))
 
+    def __enter__(self) -> RankGate:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        """Leave the process group. One still live at exit aborted the process ("terminate
+        called without an active exception", SIGABRT) in 3 of 16 torchrun runs once the
+        command exited without the GC's last sweep (:func:`pipelines.command.entry`), which
+        had destroyed it before; 0 of 30 with this."""
+        distributed.shutdown()
+
     def run_in_rank0(self, name: str, work: Callable[[], Results],
                      store: ArtifactStore) -> tuple[Results, bool]:
         """(the stage's results, whether this rank ran it): rank 0 runs ``work()``; the

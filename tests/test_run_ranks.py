@@ -120,3 +120,24 @@ def test_a_stage_failing_in_rank_0_fails_both_ranks_in_one_line(tmp_path):
     # prints its own ChildFailedError)
     curate = tmp_path / "art" / "curate"
     assert not curate.exists() or not [p for p in curate.iterdir() if not p.name.startswith(".")]
+
+
+def test_the_gate_leaves_the_process_group_when_the_command_ends(tmp_path):
+    """`pipelines run` under torchrun leaves the process group before the interpreter exits:
+    a gloo group still live at exit aborted rank 0 with SIGABRT in 3 of 16 runs."""
+    import torch.distributed as dist
+
+    from models.distributed import Dist
+    from pipelines.ranks import RankGate
+
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'store'}", rank=0,
+                            world_size=1)
+    try:
+        with pytest.raises(RuntimeError, match="stage failed"):
+            with RankGate(Dist(), None):
+                assert dist.is_initialized()
+                raise RuntimeError("stage failed")
+        assert not dist.is_initialized()
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
