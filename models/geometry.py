@@ -102,12 +102,16 @@ def box_corners(centre: Tensor, direction: Tensor, size: Tensor) -> Tensor:
     """(..., 4, 2) corners of oriented boxes: centre (..., 2), unit heading direction
     (..., 2), size (..., 2) = (length, width); broadcastable. Order: front left, front right,
     rear right, rear left."""
-    n = torch.stack([-direction[..., 1], direction[..., 0]], dim=-1)
-    along = (0.5 * size[..., :1] * direction)[..., None, :]
-    across = (0.5 * size[..., 1:] * n)[..., None, :]
     s = torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]], dtype=centre.dtype,
                      device=centre.device)
-    return centre[..., None, :] + s[:, :1] * along + s[:, 1:] * across
+    half_length, half_width = 0.5 * size[..., 0], 0.5 * size[..., 1]
+    dx, dy = direction[..., 0], direction[..., 1]
+    # per axis, on (..., 4) tensors (faster than broadcasting over a last axis of 2, forward
+    # and backward); the across vector is the direction turned left, (-dy, dx)
+    axes = [(centre[..., 0], half_length * dx, half_width * -dy),
+            (centre[..., 1], half_length * dy, half_width * dx)]
+    return torch.stack([c[..., None] + s[:, 0] * a[..., None] + s[:, 1] * n[..., None]
+                        for c, a, n in axes], dim=-1)
 
 
 # ---------------------------------------------------------------- segments and polylines
@@ -214,16 +218,6 @@ def _dot(u: Tensor, v: Tensor) -> Tensor:
     return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1]
 
 
-def _projection(p: Tensor, seg_a: Tensor, seg_e: Tensor, eps: float = 0.0
-                ) -> tuple[Tensor, Tensor, Tensor]:
-    """(relative position p - a, projection parameter t, distance) of points p (..., 2) to
-    segments a, a + e (..., S, 2), each (..., S) but the first (..., S, 2)."""
-    rel = p[..., None, :] - seg_a
-    t = _dot(rel, seg_e) / _dot(seg_e, seg_e).clamp(min=1e-12)
-    off = rel - t.clamp(0.0, 1.0)[..., None] * seg_e
-    return rel, t, (_dot(off, off) + eps).sqrt()
-
-
 def edge_signed_distance(points: Tensor, lines: Tensor, valid: Tensor,
                          before: tuple[Tensor, Tensor] | None = None,
                          after: tuple[Tensor, Tensor] | None = None, eps: float = 0.0
@@ -262,10 +256,23 @@ def edge_signed_distance(points: Tensor, lines: Tensor, valid: Tensor,
                      device=points.device)
     if flat.numel():
         b = flat // points.shape[1]
-        _, _, d = _projection(points.flatten(0, 1)[flat], seg_a[b, line, seg][:, None],
-                              seg_e[b, line, seg][:, None], eps)
-        out = out.index_put((flat,), sign * d[:, 0])
+        winner = (b * seg_a.shape[1] + line) * seg_a.shape[2] + seg       # into (B*L*S, 2)
+        a, e = (x.flatten(0, 2).index_select(0, winner) for x in (seg_a, seg_e))
+        d = _winner_distance(points.flatten(0, 1)[flat], a, e, eps)
+        out = out.index_put((flat,), sign * d)
     return out.view(points.shape[:2])
+
+
+def _winner_distance(p: Tensor, a: Tensor, e: Tensor, eps: float) -> Tensor:
+    """(n,) distances of points p (n, 2) to their segments a, a + e (n, 2), under a square
+    root with `eps` m^2 added; per axis (faster in torch than (n, 2) tensors, forward and
+    backward)."""
+    (px, py), (ax, ay), (ex, ey) = (x.unbind(-1) for x in (p, a, e))
+    rx, ry = px - ax, py - ay
+    t = (rx * ex + ry * ey) / (ex * ex + ey * ey).clamp(min=1e-12)
+    t = t.clamp(0.0, 1.0)
+    ox, oy = rx - t * ex, ry - t * ey
+    return (ox * ox + oy * oy + eps).sqrt()
 
 
 def _nearest_signed_segments(points: Tensor, pts: Tensor, seg_a: Tensor, seg_e: Tensor,
@@ -377,4 +384,6 @@ def step_direction(plans: Tensor, floor_m: float = 0.05, stride: int = 1,
     else:
         step = plans[..., stride - 1::stride, :] - plans[..., stride - 2::stride, :]
     step = step + torch.tensor([floor_m, 0.0], dtype=plans.dtype, device=plans.device)
-    return step / step.norm(dim=-1, keepdim=True)
+    norm = step.norm(dim=-1)
+    # per axis: a division broadcast over a last axis of 2 is slow in torch, its backward more
+    return torch.stack([u / norm for u in step.unbind(-1)], dim=-1)

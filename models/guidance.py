@@ -181,6 +181,14 @@ def _square_norm(v: Tensor) -> Tensor:
     return v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1]
 
 
+def _square_distance(p: Tensor, q: Tensor) -> Tensor:
+    """|p - q|^2 (...) of broadcast 2-d vectors p, q (..., 2): the values of
+    _square_norm(p - q), per axis (no (..., 2) intermediate: faster when broadcasting
+    grows the result)."""
+    dx, dy = p[..., 0] - q[..., 0], p[..., 1] - q[..., 1]
+    return dx * dx + dy * dy
+
+
 def _times(steps: int, like: Tensor) -> Tensor:
     return torch.arange(1, steps + 1, dtype=like.dtype, device=like.device) * DT
 
@@ -216,7 +224,7 @@ class CollisionCost:
     def _nearest(self, plans: Tensor) -> Tensor:
         """Indices (B, M) of the agents that come nearest any of the scene's plans (at every
         other checked step)."""
-        d = _square_norm(plans[:, :, ::2, None] - self.pos[:, None, ::2])  # (B, K, T', A)
+        d = _square_distance(plans[:, :, ::2, None], self.pos[:, None, ::2])  # (B, K, T', A)
         d = d.amin(dim=(1, 2)).masked_fill(~self.valid, _BIG)
         return d.topk(min(self.max_agents, d.shape[1]), dim=1, largest=False).indices
 
@@ -247,7 +255,7 @@ class CollisionCost:
             # a disc can only reach a box whose circumcircle comes within its reach
             reach = (self.offsets.abs().max() + self.radius + self.margin
                      + half.norm(dim=-1) + 1e-3)                          # (B, M)
-            gap = _square_norm(plans[:, :, :, None] - pos[:, None])       # (B, K, T', M)
+            gap = _square_distance(plans[:, :, :, None], pos[:, None])    # (B, K, T', M)
             near = (gap < reach[:, None, None].square()) & valid[:, None, None]
             bi, ki, ti, mi = near.nonzero(as_tuple=True)
             pen = self._penetration(plans[bi, ki, ti], direction[bi, ki, ti], pos[bi, ti, mi],
@@ -305,16 +313,20 @@ def kinematics(plans: Tensor, history: Tensor, history_valid: Tensor
     :func:`models.geometry.step_direction`."""
     v0 = history[:, -1, _EGO_V]                                           # (B, 2)
     prev = torch.where(history_valid[:, -2:-1], history[:, -2, _EGO_XY], -v0 * DT)
-    start = torch.stack([prev, torch.zeros_like(v0)], dim=1)              # (B, 2, 2)
-    path = torch.cat([start[:, None].expand(-1, plans.shape[1], -1, -1), plans], dim=2)
-    steps = path.diff(dim=2)                                              # (B, K, T+1, 2)
-    vel = steps / DT
-    acc = vel.diff(dim=2) / DT                                            # (B, K, T, 2)
-    jerk = acc.diff(dim=2) / DT                                           # (B, K, T-1, 2)
-    u = step_direction(plans, steps=steps[:, :, 1:])
-    lon = acc[..., 0] * u[..., 0] + acc[..., 1] * u[..., 1]
-    lat = acc[..., 1] * u[..., 0] - acc[..., 0] * u[..., 1]
-    return lon, lat, (_square_norm(jerk) + 1e-12).sqrt()
+    # per axis, on (B, K, T) tensors: several times faster than on (..., 2) ones, forward and
+    # backward (torch's broadcasts over a last axis of 2), the same values to the bit
+    axes = []
+    for start, plan in zip(prev.unbind(-1), plans.unbind(-1)):
+        ends = torch.stack([start, torch.zeros_like(start)], dim=1)[:, None]   # (B, 1, 2)
+        path = torch.cat([ends.expand(-1, plans.shape[1], -1), plan], dim=2)   # (B, K, T+2)
+        steps = path.diff(dim=2)                                          # (B, K, T+1)
+        acc = (steps / DT).diff(dim=2) / DT                               # (B, K, T)
+        axes.append((steps[:, :, 1:], acc, acc.diff(dim=2) / DT))         # jerk (B, K, T-1)
+    (sx, ax, jx), (sy, ay, jy) = axes
+    ux, uy = step_direction(plans, steps=torch.stack([sx, sy], dim=-1)).unbind(-1)
+    lon = ax * ux + ay * uy
+    lat = ay * ux - ax * uy
+    return lon, lat, (jx * jx + jy * jy + 1e-12).sqrt()
 
 
 class ComfortCost:

@@ -20,7 +20,7 @@ from latent.fit import fit_codec_arrays
 from latent.synthetic import smooth_trajectories
 from latent.torch_codec import TorchTrajectoryCodec
 from features.config import FeatureConfig
-from features.schema import sample_arrays
+from features.schema import EGO_CHANNELS, sample_arrays
 from models.evaluation import diffusion_predict
 from models.guidance import (DT, CollisionCost, ComfortCost, EdgeOffroadCost, GuidanceConfig,
                              GuidanceSchedule, OffroadCost, RouteCost, goal_steps, kinematics,
@@ -338,6 +338,56 @@ def test_comfort_value_and_kinematics():
     _, lat, _ = kinematics(circle, scene["ego_history"], scene["ego_history_valid"])
     assert float(lat[0, 0, 5:].mean()) == pytest.approx(100 / 15, rel=0.02)
     torch.autograd.gradcheck(lambda p: ComfortCost(scene)(p), circle.clone().requires_grad_(True))
+
+
+def test_per_axis_geometry_equals_the_vector_formulas():
+    """kinematics and box_corners work per axis for speed: the same values to the bit as the
+    formulas on (..., 2) tensors they replaced, and the same gradients."""
+    from models.geometry import box_corners
+
+    torch.manual_seed(3)
+    plans = (torch.randn(3, 5, 80, 2) * 0.3 + torch.tensor([1.0, 0.0])).cumsum(2)
+    history = torch.randn(3, 11, len(EGO_CHANNELS))
+    history_valid = torch.tensor([True, False, True])[:, None].expand(3, 11).clone()
+
+    xy = [EGO_CHANNELS.index("x"), EGO_CHANNELS.index("y")]
+    v = [EGO_CHANNELS.index("vx"), EGO_CHANNELS.index("vy")]
+
+    def vector_kinematics(p):
+        v0 = history[:, -1, v]
+        prev = torch.where(history_valid[:, -2:-1], history[:, -2, xy], -v0 * DT)
+        start = torch.stack([prev, torch.zeros_like(v0)], dim=1)
+        path = torch.cat([start[:, None].expand(-1, p.shape[1], -1, -1), p], dim=2)
+        steps = path.diff(dim=2)
+        acc = (steps / DT).diff(dim=2) / DT
+        jerk = acc.diff(dim=2) / DT
+        u = step_direction(p, steps=steps[:, :, 1:])
+        lon = acc[..., 0] * u[..., 0] + acc[..., 1] * u[..., 1]
+        lat = acc[..., 1] * u[..., 0] - acc[..., 0] * u[..., 1]
+        return lon, lat, (jerk[..., 0] * jerk[..., 0] + jerk[..., 1] * jerk[..., 1]
+                          + 1e-12).sqrt()
+
+    def vector_corners(centre, direction, size):
+        n = torch.stack([-direction[..., 1], direction[..., 0]], dim=-1)
+        along = (0.5 * size[..., :1] * direction)[..., None, :]
+        across = (0.5 * size[..., 1:] * n)[..., None, :]
+        s = torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])
+        return centre[..., None, :] + s[:, :1] * along + s[:, 1:] * across
+
+    direction = step_direction(plans)
+    size = torch.tensor([4.8, 2.0])
+    for ours, theirs in ((kinematics(plans, history, history_valid), vector_kinematics(plans)),
+                         ((box_corners(plans, direction, size),),
+                          (vector_corners(plans, direction, size),))):
+        for a, b in zip(ours, theirs):
+            assert torch.equal(a, b)
+    weights = [torch.randn(x.shape) for x in vector_kinematics(plans)]
+    p1, p2 = plans.clone().requires_grad_(True), plans.clone().requires_grad_(True)
+    (g1,) = torch.autograd.grad(sum((w * x).sum() for w, x in zip(
+        weights, kinematics(p1, history, history_valid))), p1)
+    (g2,) = torch.autograd.grad(sum((w * x).sum() for w, x in zip(
+        weights, vector_kinematics(p2))), p2)
+    torch.testing.assert_close(g1, g2, rtol=1e-6, atol=1e-6)
 
 
 # -- guided sampling on a toy model ----------------------------------------------------------
