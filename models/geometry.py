@@ -251,15 +251,16 @@ def edge_signed_distance(points: Tensor, lines: Tensor, valid: Tensor,
     seg_a, seg_e = pts[:, :, :-1], pts[:, :, 1:] - pts[:, :, :-1]           # (B, L, P+1, 2)
     seg_ok = ok[:, :, :-1] & ok[:, :, 1:] & (_dot(seg_e, seg_e) > 1e-12)
     with torch.no_grad():
-        flat, line, seg, sign = _nearest_signed_segments(points, pts, seg_a, seg_e, seg_ok)
-    out = torch.full((points.shape[0] * points.shape[1],), torch.nan, dtype=points.dtype,
-                     device=points.device)
+        flat, b, line, seg, sign = _nearest_signed_segments(points, pts, seg_a, seg_e, seg_ok)
+    n = points.shape[0] * points.shape[1]
+    out = torch.full((n,), torch.nan, dtype=points.dtype, device=points.device)
     if flat.numel():
-        b = flat // points.shape[1]
         winner = (b * seg_a.shape[1] + line) * seg_a.shape[2] + seg       # into (B*L*S, 2)
         a, e = (x.flatten(0, 2).index_select(0, winner) for x in (seg_a, seg_e))
-        d = _winner_distance(points.flatten(0, 1)[flat], a, e, eps)
-        out = out.index_put((flat,), sign * d)
+        every = flat.numel() == n                 # every point has one: no gather, no scatter
+        p = points.flatten(0, 1) if every else points.flatten(0, 1)[flat]
+        d = sign * _winner_distance(p, a, e, eps)
+        out = d if every else out.index_put((flat,), d)
     return out.view(points.shape[:2])
 
 
@@ -277,19 +278,21 @@ def _winner_distance(p: Tensor, a: Tensor, e: Tensor, eps: float) -> Tensor:
 
 def _nearest_signed_segments(points: Tensor, pts: Tensor, seg_a: Tensor, seg_e: Tensor,
                              seg_ok: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """For :func:`edge_signed_distance`, without gradient: (point (n,) as b * Q + q, its
-    winning polyline (n,), extended segment (n,) and sign (n,)) for every point (B, Q, 2)
-    that has a polyline with a valid segment (the compiled search, :mod:`models._edge_jit`)."""
+    """For :func:`edge_signed_distance`, without gradient: (point (n,) as b * Q + q in
+    increasing order, its scene b (n,), winning polyline (n,), extended segment (n,) and sign
+    (n,)) for every point (B, Q, 2) that has a polyline with a valid segment (the compiled
+    search, :mod:`models._edge_jit`)."""
     from models._edge_jit import nearest_signed_segments
 
     convex = cross(seg_e[:, :, :-1], seg_e[:, :, 1:]) > 0                  # (B, L, P)
     arrays = [np.ascontiguousarray(x.detach().cpu().numpy())
               for x in (points, pts, seg_a, seg_e, seg_ok, convex)]
     consts = np.array([0.0, 1.0, 1e-12], dtype=arrays[0].dtype)
-    line, seg, sign = (torch.from_numpy(x).to(points.device).flatten()
-                       for x in nearest_signed_segments(*arrays, consts))
-    flat = (line >= 0).nonzero()[:, 0]
-    return flat, line[flat], seg[flat], sign[flat]
+    line, seg, sign = nearest_signed_segments(*arrays, consts)              # (B, Q) each
+    found = line >= 0
+    scene = np.broadcast_to(np.arange(line.shape[0])[:, None], line.shape)[found]
+    return tuple(torch.from_numpy(x).to(points.device)
+                 for x in (np.flatnonzero(found), scene, line[found], seg[found], sign[found]))
 
 
 def inside_convex(points: Tensor, hull: Tensor) -> Tensor:
