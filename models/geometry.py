@@ -371,6 +371,20 @@ def plan_heading(plans: Tensor, min_motion_m: float = 0.05, history: Tensor | No
     return torch.atan2(hy, hx)
 
 
+def strided_waypoints(plans: Tensor, stride: int, floor_m: float = 0.05
+                      ) -> tuple[Tensor, Tensor]:
+    """(every `stride`-th waypoint (..., T / stride, 2), its :func:`step_direction`): the
+    values of plans[..., stride - 1::stride, :] and step_direction(plans, floor_m, stride),
+    both from one slice of the plans where T is a multiple of `stride` (a slice's backward
+    fills a zero tensor of the plans' size: one instead of three)."""
+    t = plans.shape[-2]
+    if stride < 2 or t % stride:
+        return plans[..., stride - 1::stride, :], step_direction(plans, floor_m, stride)
+    pairs = plans.unflatten(-2, (t // stride, stride))[..., stride - 2:, :]  # (..., T/s, 2, 2)
+    prev, points = pairs.unbind(-2)
+    return points, step_direction(plans, floor_m, steps=points - prev)
+
+
 def step_direction(plans: Tensor, floor_m: float = 0.05, stride: int = 1,
                    steps: Tensor | None = None) -> Tensor:
     """Unit direction of travel (..., T, 2) of plans (..., T, 2), differentiable: the step

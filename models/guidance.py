@@ -61,7 +61,8 @@ from torch import Tensor
 
 from features.config import FUTURE_STEPS, FeatureConfig
 from features.schema import AGENT_CHANNELS, EGO_CHANNELS
-from models.geometry import DT, ComfortLimits, box_signed_distance, step_direction
+from models.geometry import (DT, ComfortLimits, box_signed_distance, step_direction,
+                             strided_waypoints)
 from models.guidance_offroad import OFFROAD_RULES, EdgeOffroadCost, OffroadCost
 
 _AGENT_XY = [AGENT_CHANNELS.index("x"), AGENT_CHANNELS.index("y")]
@@ -244,8 +245,7 @@ class CollisionCost:
         b, k = plans.shape[:2]
         if self.valid.shape[1] == 0:
             return plans.new_zeros((b, k))
-        direction = step_direction(plans, stride=self.stride)
-        plans = plans[:, :, self.stride - 1::self.stride]                 # (B, K, T', 2)
+        plans, direction = strided_waypoints(plans, self.stride)          # (B, K, T', 2)
         with torch.no_grad():
             idx = self._nearest(plans)                                    # (B, M)
             rows = torch.arange(b, device=plans.device)[:, None]

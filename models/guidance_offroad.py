@@ -12,7 +12,7 @@ from torch import Tensor
 from features.extract import LANE_BIKE
 from features.schema import MAP_CHANNELS
 from models.geometry import (DT, box_corners, edge_signed_distance, point_segment_distance,
-                             step_direction)
+                             strided_waypoints)
 
 _MAP_XY = [MAP_CHANNELS.index("x"), MAP_CHANNELS.index("y")]
 _MAP_IS_LANE, _MAP_TYPE = MAP_CHANNELS.index("is_lane"), MAP_CHANNELS.index("type_code")
@@ -170,8 +170,7 @@ class EdgeOffroadCost:
 
     def _edges(self, plans: Tensor) -> Tensor:
         """The road-edge cost (E, K) of the scenes with road edges, plans (E, K, T, 2)."""
-        direction = step_direction(plans, stride=self.stride)
-        points = plans[:, :, self.stride - 1::self.stride]               # (E, K, T', 2)
+        points, direction = strided_waypoints(plans, self.stride)        # (E, K, T', 2)
         corners = box_corners(points, direction, self.size)              # (E, K, T', 4, 2)
         sd = edge_signed_distance(corners.flatten(1, 3), self.lines, self.valid, self.before,
                                   self.after, eps=_SEG_EPS).view(corners.shape[:-1])

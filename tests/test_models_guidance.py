@@ -343,7 +343,7 @@ def test_comfort_value_and_kinematics():
 def test_per_axis_geometry_equals_the_vector_formulas():
     """kinematics and box_corners work per axis for speed: the same values to the bit as the
     formulas on (..., 2) tensors they replaced, and the same gradients."""
-    from models.geometry import box_corners
+    from models.geometry import box_corners, strided_waypoints
 
     torch.manual_seed(3)
     plans = (torch.randn(3, 5, 80, 2) * 0.3 + torch.tensor([1.0, 0.0])).cumsum(2)
@@ -388,6 +388,10 @@ def test_per_axis_geometry_equals_the_vector_formulas():
     (g2,) = torch.autograd.grad(sum((w * x).sum() for w, x in zip(
         weights, vector_kinematics(p2))), p2)
     torch.testing.assert_close(g1, g2, rtol=1e-6, atol=1e-6)
+    for stride in (1, 4, 8, 7):                 # 7: 80 is no multiple, the slices themselves
+        points, direction = strided_waypoints(plans, stride)
+        assert torch.equal(points, plans[..., stride - 1::stride, :])
+        assert torch.equal(direction, step_direction(plans, stride=stride))
 
 
 # -- guided sampling on a toy model ----------------------------------------------------------
