@@ -277,7 +277,7 @@ def _winner_distance(p: Tensor, a: Tensor, e: Tensor, eps: float) -> Tensor:
 
 
 def _nearest_signed_segments(points: Tensor, pts: Tensor, seg_a: Tensor, seg_e: Tensor,
-                             seg_ok: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+                             seg_ok: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """For :func:`edge_signed_distance`, without gradient: (point (n,) as b * Q + q in
     increasing order, its scene b (n,), winning polyline (n,), extended segment (n,) and sign
     (n,)) for every point (B, Q, 2) that has a polyline with a valid segment (the compiled

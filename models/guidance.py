@@ -313,8 +313,8 @@ def kinematics(plans: Tensor, history: Tensor, history_valid: Tensor
     :func:`models.geometry.step_direction`."""
     v0 = history[:, -1, _EGO_V]                                           # (B, 2)
     prev = torch.where(history_valid[:, -2:-1], history[:, -2, _EGO_XY], -v0 * DT)
-    # per axis, on (B, K, T) tensors: several times faster than on (..., 2) ones, forward and
-    # backward (torch's broadcasts over a last axis of 2), the same values to the bit
+    # per axis, on (B, K, T) tensors: faster than on (..., 2) ones, forward and backward
+    # (torch is slow to broadcast over a last axis of 2), the same values to the bit
     axes = []
     for start, plan in zip(prev.unbind(-1), plans.unbind(-1)):
         ends = torch.stack([start, torch.zeros_like(start)], dim=1)[:, None]   # (B, 1, 2)
