@@ -176,16 +176,9 @@ def total_cost(terms: Terms, plans: Tensor) -> Tensor:
                                                                    device=plans.device))
 
 
-def _square_norm(v: Tensor) -> Tensor:
-    """|v|^2 (...) of 2-d vectors v (..., 2): the same values as v.square().sum(-1), several
-    times faster (a reduction over a last axis of 2 is slow in torch)."""
-    return v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1]
-
-
 def _square_distance(p: Tensor, q: Tensor) -> Tensor:
-    """|p - q|^2 (...) of broadcast 2-d vectors p, q (..., 2): the values of
-    _square_norm(p - q), per axis (no (..., 2) intermediate: faster when broadcasting
-    grows the result)."""
+    """|p - q|^2 (...) of broadcast 2-d vectors p, q (..., 2), per axis: no (..., 2)
+    intermediate and no reduction over a last axis of 2, both slow in torch."""
     dx, dy = p[..., 0] - q[..., 0], p[..., 1] - q[..., 1]
     return dx * dx + dy * dy
 
